@@ -1,0 +1,1 @@
+"""FastAPI application: REST, WebSocket streams and the static dashboard (reads snapshots only)."""
