@@ -3,19 +3,138 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
+
+SCENARIO_HELP = "built-in scenario name or path to a TOML file"
+SET_HELP = "override a scenario value, e.g. --set wind.mean_speed_kmh=20 (repeatable)"
+
+
+def _kinematics():
+    from server.engine.kinematics import MicoKinematics
+    from server.hardware.mico_description import urdf_xml
+
+    return MicoKinematics(urdf_xml())
+
+
+def _load_world(args: argparse.Namespace):
+    from server.scenario import load_world
+
+    return load_world(args.scenario, _kinematics(), args.set)
 
 
 def _cmd_urdf(args: argparse.Namespace) -> int:
     from server.hardware.mico_description import urdf_path
 
     path = urdf_path(regenerate=args.regenerate)
-    if args.print_path:
-        print(path)
-    else:
-        print(path.read_text())
+    print(path if args.print_path else path.read_text())
     return 0
+
+
+def _cmd_scenarios(_args: argparse.Namespace) -> int:
+    from server.scenario import builtin_names, load_scenario
+
+    for name in builtin_names():
+        scenario, _ = load_scenario(name)
+        print(f"{name:20s} {scenario.description}")
+    return 0
+
+
+def _cmd_sim_snapshot(args: argparse.Namespace) -> int:
+    import cv2
+
+    from server.clock import ManualClock
+    from server.hardware.simulation import build_rig
+    from server.visualise import draw_truth
+
+    world = _load_world(args)
+    rig = build_rig(world, _kinematics(), ManualClock(args.time))
+    frame = rig.camera.render_at(args.time, rig.camera_pose())
+    image = (
+        draw_truth(frame.image_bgr, frame.truth, world.target_id) if args.truth else frame.image_bgr
+    )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(args.out), image):
+        raise SystemExit(f"could not write {args.out}")
+    target = frame.truth.apple(world.target_id)
+    print(
+        f"wrote {args.out} ({world.scenario.name}, t = {args.time:.2f} s, target "
+        f"visible fraction {target.visible_fraction:.2f})"
+    )
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from server.bench_render import run_render_benchmark
+    from server.clock import ManualClock
+    from server.hardware.simulation import build_rig
+
+    world = _load_world(args)
+    rig = build_rig(world, _kinematics(), ManualClock())
+    result = run_render_benchmark(
+        world.scene,
+        rig.camera_pose(),
+        world.intrinsics,
+        n_frames=args.frames,
+        progress=not args.json,
+    )
+    result["scenario"] = world.scenario.name
+    text = json.dumps(result, indent=2)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    if args.json:
+        print(text)
+    else:
+        print(
+            f"render {result['width']}x{result['height']}, {result['n_apples']} apples, "
+            f"{result['n_leaves']} leaves: {result['fps']:.1f} frames/s, "
+            f"p50 {result['ms_per_frame_p50']:.2f} ms, p99 {result['ms_per_frame_p99']:.2f} ms"
+        )
+    return 0
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    """Run the simulated arm and camera in real time, headless, writing frames to a folder."""
+    import cv2
+
+    from server.clock import WallClock
+    from server.hardware.simulation import build_rig
+
+    world = _load_world(args)
+    rig = build_rig(world, _kinematics(), WallClock())
+    args.out.mkdir(parents=True, exist_ok=True)
+    latest = args.out / "latest.jpg"
+    print(f"simulating {world.scenario.name!r} in real time; frames go to {latest.resolve()}")
+    print(f"(one frame in {args.keep_every} also kept as frame_NNNNNN.jpg; Ctrl-C to stop)")
+    deadline = time.monotonic() + args.duration if args.duration else None
+    written = 0
+    try:
+        while deadline is None or time.monotonic() < deadline:
+            frame = rig.camera.read()
+            if frame is None:
+                time.sleep(0.002)
+                continue
+            partial = args.out / "latest.tmp.jpg"
+            cv2.imwrite(str(partial), frame.image_bgr)
+            partial.replace(latest)
+            if frame.seq % args.keep_every == 0:
+                cv2.imwrite(str(args.out / f"frame_{frame.seq:06d}.jpg"), frame.image_bgr)
+            written += 1
+    except KeyboardInterrupt:
+        print()
+    finally:
+        rig.arm.stop()
+    print(f"stopped after {written} frames ({rig.camera.frames_dropped} dropped); arm stopped")
+    return 0
+
+
+def _add_scenario_args(parser: argparse.ArgumentParser, default: str | None = None) -> None:
+    parser.add_argument("--scenario", default=default, required=default is None, help=SCENARIO_HELP)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,15 +149,47 @@ def build_parser() -> argparse.ArgumentParser:
     urdf.add_argument("--print-path", action="store_true", help="print only the URDF's path")
     urdf.add_argument("--regenerate", action="store_true", help="regenerate even if cached")
     urdf.set_defaults(handler=_cmd_urdf)
+
+    scenarios = sub.add_parser("scenarios", help="list the built-in scenarios")
+    scenarios.set_defaults(handler=_cmd_scenarios)
+
+    snapshot = sub.add_parser("sim-snapshot", help="write the simulated camera's first frame")
+    _add_scenario_args(snapshot)
+    snapshot.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    snapshot.add_argument("--truth", action="store_true", help="draw the true ellipses")
+    snapshot.add_argument("--time", type=float, default=0.0, help="scene time (s), default 0")
+    snapshot.set_defaults(handler=_cmd_sim_snapshot)
+
+    sim = sub.add_parser("sim", help="run the simulated arm and orchard headless in real time")
+    _add_scenario_args(sim, default="outdoor-wind")
+    sim.add_argument("--out", type=Path, default=Path("out/live"), help="folder for frames")
+    sim.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: forever)")
+    sim.add_argument("--keep-every", type=int, default=30, help="keep one frame in N on disk")
+    sim.set_defaults(handler=_cmd_sim)
+
+    bench = sub.add_parser("bench", help="run a benchmark")
+    bench_sub = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
+    render = bench_sub.add_parser("render", help="simulated camera rendering speed (one core)")
+    _add_scenario_args(render, default="outdoor-wind")
+    render.add_argument("--frames", type=int, default=300, help="frames to time")
+    render.add_argument("--json", action="store_true", help="print the result as JSON")
+    render.add_argument("--out", type=Path, help="also write the JSON result to this file")
+    render.set_defaults(handler=_cmd_bench)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script."""
+    from server.scenario import ScenarioError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     handler: Callable[[argparse.Namespace], int] = args.handler
-    return handler(args)
+    try:
+        return handler(args)
+    except ScenarioError as error:
+        print(f"orchard-servo: scenario error:\n{error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
