@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/orchard-servo serve
+	$(BIN)/orchard-servo sim --scenario outdoor-wind --out out/live
 
 test: $(STAMP)
 	$(BIN)/ruff check .
