@@ -21,6 +21,7 @@ from server.engine.camera import CameraIntrinsics
 from server.engine.kinematics import HOME_JOINTS_RAD, MicoKinematics
 from server.engine.spatial import make_transform, rotation_from_rpy, transform_points
 from server.hardware.orchard import populate
+from server.hardware.sim_arm import SimArmConfig
 from server.hardware.orchard.scene import (
     AppleSpec,
     BackgroundSpec,
@@ -99,11 +100,22 @@ class CameraConfig(_Section):
 
 
 class ArmConfig(_Section):
-    """The arm's start configuration: six joint angles (deg), default the MoveIt home pose."""
+    """The arm's start configuration (six joint angles, deg; default the MoveIt home pose) and the
+    low-level behaviour of the simulated Mico (see :class:`SimArmConfig`)."""
 
     start_joints_deg: Annotated[list[float], Field(min_length=6, max_length=6)] = [
         float(v) for v in np.round(np.degrees(HOME_JOINTS_RAD), 4)
     ]
+    linear_deadband_m_s: NonNegativeFloat = 0.025
+    angular_deadband_rad_s: NonNegativeFloat = 0.15
+    max_linear_m_s: PositiveFloat = 0.2
+    max_angular_rad_s: PositiveFloat = 1.0
+    response_time_constant_s: NonNegativeFloat = 0.05
+    expiry_ticks: Annotated[int, Field(ge=1, le=100)] = 3
+
+    def sim_config(self) -> SimArmConfig:
+        """The simulated arm's configuration."""
+        return SimArmConfig(**self.model_dump(exclude={"start_joints_deg"}))
 
     _finite = field_validator("start_joints_deg")(_finite_vector)
 

@@ -8,6 +8,7 @@ closed form, with a = exp(-dt/τ) the per-tick decay factor.
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -64,10 +65,9 @@ def stretched_joints_rad(kinematics: MicoKinematics) -> np.ndarray:
 def make_arm(
     kinematics: MicoKinematics,
     start_joints_rad: np.ndarray = HOME_JOINTS_RAD,
-    config: SimArmConfig = SimArmConfig(),
 ) -> tuple[SimulatedMico, ManualClock]:
     clock = ManualClock()
-    return SimulatedMico(kinematics, clock, config, start_joints_rad), clock
+    return SimulatedMico(kinematics, clock, start_joints_rad=start_joints_rad), clock
 
 
 def stream_cartesian(
@@ -264,8 +264,25 @@ def test_singular_configuration_slows_without_blowing_up(
         rates = arm.read_state().joint_velocities_rad_s
         assert np.all(np.isfinite(rates))
         assert np.all(np.abs(rates) <= limits * (1 + 1e-9))
+        assert np.all(np.abs(rates) < 0.1 * limits)
     travelled_m = (arm.read_state().T_base_ee[:3, 3] - start_m) @ lost_direction
     assert abs(travelled_m) < 0.1 * 0.1 * travelled_after(20)
+
+
+def test_cartesian_command_beyond_the_joint_speed_limits_is_slowed_in_its_direction(
+    kinematics: MicoKinematics,
+):
+    """At Home, 0.2 m/s along x needs joint 1 at ~105 deg/s: the fastest joint runs at its limit,
+    the tool keeps its heading, only slower."""
+    arm, clock = make_arm(kinematics)
+    command = np.array([0.2, 0.0, 0.0])
+    stream_cartesian(arm, clock, command, ZERO3, ticks=40)
+    linear, _ = measured_twist(arm, clock, command, ZERO3)
+    usage = np.abs(arm.read_state().joint_velocities_rad_s) / kinematics.limits.velocity_rad_s
+    assert usage.max() == pytest.approx(1.0, abs=1e-3)
+    assert usage.max() <= 1.0 + 1e-12
+    assert 0.05 < np.linalg.norm(linear) < 0.1
+    assert linear @ command / (np.linalg.norm(linear) * 0.2) > 0.99
 
 
 def test_first_order_response_reaches_63_percent_after_one_time_constant(
@@ -426,9 +443,8 @@ def test_invalid_command_is_rejected_and_the_arm_stops(kinematics: MicoKinematic
     assert arm.counters.received == 101
 
 
-def run_script(kinematics: MicoKinematics, polls_per_tick: int) -> np.ndarray:
-    """A mixed command script; extra polls between commands must not change the trajectory."""
-    arm, clock = make_arm(kinematics)
+def play_script(arm: SimulatedMico, clock: ManualClock, polls_per_tick: int = 1) -> np.ndarray:
+    """A mixed command script; returns the joints (rad) once the arm has come to rest."""
     rng = np.random.default_rng(3)
     for step in range(120):
         if step < 60:
@@ -440,6 +456,10 @@ def run_script(kinematics: MicoKinematics, polls_per_tick: int) -> np.ndarray:
             arm.read_state()
     clock.advance(0.5)
     return arm.joints_rad
+
+
+def run_script(kinematics: MicoKinematics, polls_per_tick: int) -> np.ndarray:
+    return play_script(*make_arm(kinematics), polls_per_tick)
 
 
 def test_runs_are_deterministic_and_independent_of_polling(kinematics: MicoKinematics):
@@ -454,3 +474,23 @@ def test_state_is_stamped_at_the_latest_tick(kinematics: MicoKinematics):
     clock.advance(0.025)
     assert arm.read_state().stamp_s == pytest.approx(0.02)
     assert np.allclose(arm.read_state().T_base_ee, kinematics.ee_pose(HOME_JOINTS_RAD))
+
+
+def test_reads_from_another_thread_do_not_change_the_trajectory(kinematics: MicoKinematics):
+    """The live server polls state from its own thread: with the lock and lazy integration, the
+    trajectory is the same as without the poller."""
+    arm, clock = make_arm(kinematics)
+    done = threading.Event()
+
+    def poll_until_done() -> None:
+        while not done.is_set():
+            arm.read_state()
+
+    poller = threading.Thread(target=poll_until_done)
+    poller.start()
+    try:
+        joints = play_script(arm, clock)
+    finally:
+        done.set()
+        poller.join()
+    assert np.array_equal(joints, run_script(kinematics, polls_per_tick=1))

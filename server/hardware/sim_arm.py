@@ -223,6 +223,7 @@ class SimulatedMico:
 
     @property
     def config(self) -> SimArmConfig:
+        """The behaviour this arm simulates (the loop reads e.g. the DSP period from it)."""
         return self._config
 
     @property
@@ -234,7 +235,7 @@ class SimulatedMico:
 
     @property
     def counters(self) -> ArmCommandCounters:
-        """What became of the commands so far (see :class:`ArmCommandCounters`)."""
+        """A snapshot of what became of the commands so far (see :class:`ArmCommandCounters`)."""
         with self._lock:
             self._advance_to_now()
             return replace(self._counters)
@@ -325,6 +326,7 @@ class SimulatedMico:
         return joints
 
     def _limit_faults(self) -> tuple[str, ...]:
+        """Joints resting on a position limit: the arm refuses to go further, so say so."""
         faults = []
         for name, angle, lower, upper in zip(
             ARM_JOINT_NAMES,

@@ -37,7 +37,12 @@ def build_rig(world: SimWorld, kinematics: MicoKinematics, clock: Clock) -> Simu
     """
     kin = kinematics.clone()
     kin.T_ee_cam = world.T_ee_cam
-    arm = SimulatedMico(kinematics, clock, start_joints_rad=world.start_joints_rad)
+    arm = SimulatedMico(
+        kinematics,
+        clock,
+        config=world.scenario.arm.sim_config(),
+        start_joints_rad=world.start_joints_rad,
+    )
     camera_kin = kin.clone()
 
     def pose_provider(_t_s: float) -> np.ndarray:

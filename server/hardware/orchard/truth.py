@@ -134,7 +134,7 @@ def _apple_truth(
     if not projectable:
         return AppleTruth(apple_id, center_cam, float(radius_m), False, None, None, False, 0.0)
     ellipse = sphere_image_ellipse_px(center_cam, radius_m, intrinsics)
-    in_view = bool(_inside_image(np.array([[ellipse.xc, ellipse.yc, 1.0]]), intrinsics)[0])
+    in_view = bool(_pixels_inside_image(np.array([ellipse.xc, ellipse.yc]), intrinsics))
     return AppleTruth(
         apple_id=apple_id,
         center_cam_m=center_cam,
@@ -159,9 +159,13 @@ def _limb_points_of_projectable(
 
 
 def _inside_image(points_cam: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
-    """Whether points (..., 3) with Z > 0 project inside the image. Pixel centres are at integer
+    """Whether camera-frame points (..., 3) with Z > 0 project inside the image."""
+    return _pixels_inside_image(intrinsics.project(points_cam), intrinsics)
+
+
+def _pixels_inside_image(uv: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """Whether pixel coordinates (..., 2) lie in the image. Pixel centres are at integer
     coordinates, so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5] px."""
-    uv = intrinsics.project(points_cam)
     return (
         (uv[..., 0] >= -0.5)
         & (uv[..., 0] <= intrinsics.width_px - 0.5)
@@ -212,17 +216,16 @@ def _hidden_by_leaves(
     scene: SceneSpec, state: WorldState, T_cam_base: np.ndarray, limb_points: np.ndarray
 ) -> np.ndarray:
     """Ray-plane intersection with every posed leaf blade, then point-in-outline in the blade's
-    own (midrib, across) frame, where all outlines are one unit outline scaled by (L, W)."""
+    own (midrib, across) frame, where all outlines are one unit outline scaled by (L, W): the hit
+    t Q - c has midrib coordinate t (Q . m) - c . m, so every pair costs a few dense products."""
     n_apples, n_points = limb_points.shape[:2]
     if not scene.leaves or n_apples == 0:
         return np.zeros((n_apples, n_points), dtype=bool)
+    rest_midribs = np.array([leaf.axis for leaf in scene.leaves], dtype=float)
+    rest_normals = np.array([leaf.normal for leaf in scene.leaves], dtype=float)
     rotation_cam = T_cam_base[:3, :3] @ state.leaf_rotations
-    midribs = np.einsum("lij,lj->li", rotation_cam, np.array([lf.axis for lf in scene.leaves]))
-    across = np.einsum(
-        "lij,lj->li",
-        rotation_cam,
-        np.array([np.cross(lf.normal, lf.axis) for lf in scene.leaves]),
-    )
+    midribs = np.einsum("lij,lj->li", rotation_cam, rest_midribs)
+    across = np.einsum("lij,lj->li", rotation_cam, np.cross(rest_normals, rest_midribs))
     normals = np.cross(midribs, across)
     centers = transform_points(T_cam_base, state.leaf_centers_m)
     sizes = np.array([(lf.length_m, lf.width_m) for lf in scene.leaves])
@@ -231,17 +234,20 @@ def _hidden_by_leaves(
     facing = rays @ normals.T
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.einsum("lj,lj->l", normals, centers)[None, :] / facing
-    candidate = (facing != 0.0) & _segment_hits(t, t)
-    ray_index, leaf_index = np.nonzero(candidate)
-    offsets = t[ray_index, leaf_index, None] * rays[ray_index] - centers[leaf_index]
-    local = np.column_stack(
-        [
-            np.einsum("kj,kj->k", offsets, midribs[leaf_index]) / sizes[leaf_index, 0],
-            np.einsum("kj,kj->k", offsets, across[leaf_index]) / sizes[leaf_index, 1],
-        ]
+    along = (t * (rays @ midribs.T) - np.einsum("lj,lj->l", centers, midribs)) / sizes[:, 0]
+    sideways = (t * (rays @ across.T) - np.einsum("lj,lj->l", centers, across)) / sizes[:, 1]
+    outline = leaf_outline_local(1.0, 1.0)
+    half_extent = np.abs(outline).max(axis=0)
+    candidate = (
+        (facing != 0.0)
+        & _segment_hits(t, t)
+        & (np.abs(along) <= half_extent[0])
+        & (np.abs(sideways) <= half_extent[1])
     )
+    ray_index, leaf_index = np.nonzero(candidate)
+    local = np.column_stack([along[ray_index, leaf_index], sideways[ray_index, leaf_index]])
     hidden = np.zeros(len(rays), dtype=bool)
-    hidden[ray_index[_inside_polygon(local, leaf_outline_local(1.0, 1.0))]] = True
+    hidden[ray_index[_inside_polygon(local, outline)]] = True
     return hidden.reshape(n_apples, n_points)
 
 
@@ -286,9 +292,7 @@ def _hidden_by_branches(
     c = np.einsum("bj,bj->b", origin_perp, origin_perp)[None, :] - radii * radii
     radial_enter, radial_exit = _radial_interval(a, b, c)
     axial_enter, axial_exit = _axial_interval(ray_along, origin_along, lengths[None, :])
-    hits = _segment_hits(
-        np.maximum(radial_enter, axial_enter), np.minimum(radial_exit, axial_exit)
-    )
+    hits = _segment_hits(np.maximum(radial_enter, axial_enter), np.minimum(radial_exit, axial_exit))
     return hits.any(axis=1).reshape(n_apples, n_points)
 
 
