@@ -21,7 +21,6 @@ from server.engine.camera import CameraIntrinsics
 from server.engine.kinematics import HOME_JOINTS_RAD, MicoKinematics
 from server.engine.spatial import make_transform, rotation_from_rpy, transform_points
 from server.hardware.orchard import populate
-from server.hardware.sim_arm import SimArmConfig
 from server.hardware.orchard.scene import (
     AppleSpec,
     BackgroundSpec,
@@ -32,6 +31,7 @@ from server.hardware.orchard.scene import (
     SunSpec,
     WindSpec,
 )
+from server.hardware.sim_arm import SimArmConfig
 
 BUILTIN_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 NEAR_CLEARANCE_M = 0.02
@@ -395,7 +395,9 @@ def _unit(values: list[float]) -> np.ndarray:
     return vector / np.linalg.norm(vector)
 
 
-def _apples(scenario: Scenario, target_center: np.ndarray) -> list[AppleSpec]:
+def _apples(
+    scenario: Scenario, target_center: np.ndarray, camera_position: np.ndarray
+) -> list[AppleSpec]:
     target = scenario.target
     apples = [
         AppleSpec(
@@ -426,6 +428,7 @@ def _apples(scenario: Scenario, target_center: np.ndarray) -> list[AppleSpec]:
                 scenario.distractors.count,
                 seed=scenario.seed * 7919 + scenario.distractors.seed,
                 first_id=len(apples),
+                clear_view_from=camera_position if scenario.foliage.clear_view else None,
             )
         )
     return apples
@@ -478,7 +481,8 @@ def build_world(scenario: Scenario, kinematics: MicoKinematics, source: str = ""
         joint = int(np.flatnonzero(outside)[0]) + 1
         raise ScenarioError(f"{source}: arm.start_joints_deg: joint {joint} is outside its limits")
     T_base_cam = _start_camera_pose(scenario, kin)
-    apples = _apples(scenario, _target_center(scenario, T_base_cam, intrinsics))
+    target_center = _target_center(scenario, T_base_cam, intrinsics)
+    apples = _apples(scenario, target_center, T_base_cam[:3, 3])
     _check_geometry(scenario, apples, T_base_cam[:3, 3], source)
     leaves, branches = populate.grow_foliage(
         apples,

@@ -132,8 +132,9 @@ def test_missing_scenario_lists_builtins() -> None:
 
 
 def test_same_scenario_builds_the_same_world(kinematics) -> None:
-    first = build_world(*load_scenario("outdoor-wind"), kinematics=kinematics)
-    second = build_world(*load_scenario("outdoor-wind"), kinematics=kinematics)
+    scenario, source = load_scenario("outdoor-wind")
+    first = build_world(scenario, kinematics, source)
+    second = build_world(scenario, kinematics, source)
     assert len(first.scene.apples) == 10 and len(first.scene.leaves) == 50
     for a, b in zip(first.scene.leaves, second.scene.leaves, strict=True):
         assert np.array_equal(a.center_m, b.center_m) and np.array_equal(a.normal, b.normal)

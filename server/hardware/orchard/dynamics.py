@@ -34,7 +34,7 @@ REFERENCE_SPEED_KMH = 25.6
 APPLE_SWAY_AT_REFERENCE_M = (0.0055, 0.011)
 """Range of an apple's static downwind displacement (m) in a steady reference-speed wind; gusts
 and resonance add to it, giving the few mm to ~1.5 cm seen on apples in a breeze."""
-LEAF_SWAY_AT_REFERENCE_M = (0.012, 0.03)
+LEAF_SWAY_AT_REFERENCE_M = (0.02, 0.04)
 """Range of a leaf's static displacement (m) at the reference speed: leaves are far lighter."""
 APPLE_NATURAL_FREQUENCY_HZ = (1.2, 2.2)
 """Apple on stem and spur: a pendulum a few cm long, stiffened by the spur (Hz)."""
@@ -101,13 +101,26 @@ class GustyWind:
         )
 
     def speed_kmh(self, times_s: np.ndarray) -> np.ndarray:
-        """Speed (S, n_sites) in km/h at the times (S,) in s."""
-        angles = (
-            np.asarray(times_s, dtype=float)[:, None, None] * self.frequencies_rad_s
-            + self.phases_rad[None, :, :]
-        )
-        variation = np.sin(angles) @ self.amplitudes_kmh
-        return np.maximum(self.mean_kmh + variation, 0.0)
+        """Speed (S, n_sites) in km/h at the times (S,) in s.
+
+        Uses sin(w t + p) = sin(w t) cos p + cos(w t) sin p, so only S x K sines are evaluated,
+        accumulated component by component in a fixed order (bit-reproducible)."""
+        times = np.asarray(times_s, dtype=float)
+        sin_wt = np.sin(times[:, None] * self.frequencies_rad_s)
+        cos_wt = np.cos(times[:, None] * self.frequencies_rad_s)
+        weighted_cos = self.amplitudes_kmh * np.cos(self.phases_rad)
+        weighted_sin = self.amplitudes_kmh * np.sin(self.phases_rad)
+        speed = np.full((len(times), self.phases_rad.shape[0]), self.mean_kmh)
+        for k in range(len(self.frequencies_rad_s)):
+            speed += (
+                sin_wt[:, k, None] * weighted_cos[:, k] + cos_wt[:, k, None] * weighted_sin[:, k]
+            )
+        return np.maximum(speed, 0.0)
+
+    def reference_speed_kmh(self, t_s: float) -> float:
+        """Speed (km/h) at site 0, the reference point, at t_s (s)."""
+        angles = t_s * self.frequencies_rad_s + self.phases_rad[0]
+        return float(max(self.mean_kmh + np.sin(angles) @ self.amplitudes_kmh, 0.0))
 
 
 class CloudCover:
@@ -153,43 +166,30 @@ class CloudCover:
 
 
 @dataclass(frozen=True)
-class _Oscillators:
-    """Exact one-step transition of x'' + 2 zeta w x' + w^2 x = u with u held over the step:
-    x1 = p11 x0 + p12 v0 + g1 u, v1 = p21 x0 + p22 v0 + g2 u (one entry per pendulum axis)."""
+class _ModalStep:
+    """Exact step of x'' + 2 s x' + w^2 x = u (s = zeta w) with u held over the step, written in
+    the modal coordinate q = x' + (s + i wd) x, wd = w sqrt(1 - zeta^2), for which q' = l q + u
+    with l = -s + i wd: one complex multiply-add per step, and x = Im(q) / wd."""
 
-    p11: np.ndarray
-    p12: np.ndarray
-    p21: np.ndarray
-    p22: np.ndarray
-    g1: np.ndarray
-    g2: np.ndarray
+    growth: np.ndarray
+    gain: np.ndarray
 
     @classmethod
-    def over(cls, natural_rad_s: np.ndarray, damping_ratio: float, dt_s: float) -> _Oscillators:
-        """Closed-form matrix exponential of an underdamped oscillator over dt_s (s)."""
-        decay_rate = damping_ratio * natural_rad_s
-        damped_rad_s = natural_rad_s * np.sqrt(1.0 - damping_ratio * damping_ratio)
-        decay = np.exp(-decay_rate * dt_s)
-        cos, sin = np.cos(damped_rad_s * dt_s), np.sin(damped_rad_s * dt_s)
-        p11 = decay * (cos + decay_rate / damped_rad_s * sin)
-        p12 = decay * sin / damped_rad_s
-        return cls(
-            p11=p11,
-            p12=p12,
-            p21=-natural_rad_s * natural_rad_s * p12,
-            p22=decay * (cos - decay_rate / damped_rad_s * sin),
-            g1=(1.0 - p11) / (natural_rad_s * natural_rad_s),
-            g2=p12,
-        )
+    def over(cls, natural_rad_s: np.ndarray, damping_ratio: float, dt_s: float) -> _ModalStep:
+        """q(t + dt) = exp(l dt) q(t) + (exp(l dt) - 1) / l u, per pendulum axis."""
+        eigenvalue = _eigenvalue(natural_rad_s, damping_ratio)
+        growth = np.exp(eigenvalue * dt_s)
+        return cls(growth=growth, gain=(growth - 1.0) / eigenvalue)
 
-    def step(
-        self, angle: np.ndarray, rate: np.ndarray, accel: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Advance (angle rad, rate rad/s) by one step under the held forcing accel (rad/s^2)."""
-        return (
-            self.p11 * angle + self.p12 * rate + self.g1 * accel,
-            self.p21 * angle + self.p22 * rate + self.g2 * accel,
-        )
+    def step(self, modal: np.ndarray, accel: np.ndarray) -> np.ndarray:
+        """Advance the modal state under the held forcing accel (rad/s^2)."""
+        return self.growth * modal + self.gain * accel
+
+
+def _eigenvalue(natural_rad_s: np.ndarray, damping_ratio: float) -> np.ndarray:
+    """The oscillating eigenvalue -zeta w + i w sqrt(1 - zeta^2) (1/s) of each pendulum axis."""
+    damped = natural_rad_s * np.sqrt(1.0 - damping_ratio * damping_ratio)
+    return -damping_ratio * natural_rad_s + 1j * damped
 
 
 def _perpendicular_axes(arms: np.ndarray) -> np.ndarray:
@@ -232,9 +232,10 @@ class OrchardDynamics:
         ).reshape(-1, 3)
         self._arm_vectors = self._rest_centers - pivots
         self._setup_sway(scene, pivots, _stream_rng(scene.seed, wind.seed, _WIND_STREAM))
-        self._step = _Oscillators.over(self._natural_per_axis, self.damping_ratio, STEP_S)
+        self._one_grid_step = _ModalStep.over(self._natural_per_axis, self.damping_ratio, STEP_S)
+        self._damped_per_axis = _eigenvalue(self._natural_per_axis, self.damping_ratio).imag
+        self._checkpoints = {0: np.zeros(len(self._natural_per_axis), dtype=complex)}
         self._reset_to_checkpoint(0)
-        self._checkpoints: dict[int, tuple[np.ndarray, np.ndarray]] = {0: (self._angle, self._rate)}
 
     @property
     def apple_natural_frequency_hz(self) -> np.ndarray:
@@ -248,7 +249,7 @@ class OrchardDynamics:
 
     def wind_speed_kmh(self, t_s: float) -> float:
         """Wind speed (km/h) at the scene's reference point (the centroid of its objects)."""
-        return float(self._wind.speed_kmh(np.array([t_s]))[0, 0])
+        return self._wind.reference_speed_kmh(t_s)
 
     def sun_factor(self, t_s: float) -> float:
         """Direct-sun multiplier in [cloud_min_factor, 1] at t_s (s)."""
@@ -261,9 +262,9 @@ class OrchardDynamics:
         grid_step = int(np.floor(t_s / STEP_S))
         self._advance_to(grid_step)
         remainder_s = max(t_s - grid_step * STEP_S, 0.0)
-        partial = _Oscillators.over(self._natural_per_axis, self.damping_ratio, remainder_s)
-        angle, _ = partial.step(self._angle, self._rate, self._accel_at(grid_step))
-        return self._pose(t_s, angle)
+        partial = _ModalStep.over(self._natural_per_axis, self.damping_ratio, remainder_s)
+        modal = partial.step(self._modal, self._accel_block(grid_step)[grid_step % BLOCK_STEPS])
+        return self._pose(t_s, modal.imag / self._damped_per_axis)
 
     def _setup_sway(self, scene: SceneSpec, pivots: np.ndarray, rng: np.random.Generator) -> None:
         """Per-object pendulum parameters and the per-axis gains of drag and flutter."""
@@ -274,17 +275,14 @@ class OrchardDynamics:
             raise ValueError("wind direction must be a non-zero vector")
         direction = direction / np.linalg.norm(direction)
         arms, lengths = _unit_arms(pivots, self._rest_centers)
-        self._swing_axes = _perpendicular_axes(arms) if len(arms) else np.zeros((0, 2, 3))
-        self._natural_rad_s = (
-            2.0
-            * np.pi
-            * np.concatenate(
-                [
-                    rng.uniform(*APPLE_NATURAL_FREQUENCY_HZ, n_apples),
-                    rng.uniform(*LEAF_NATURAL_FREQUENCY_HZ, n_leaves),
-                ]
-            )
+        self._swing_axes = _perpendicular_axes(arms)
+        frequencies_hz = np.concatenate(
+            [
+                rng.uniform(*APPLE_NATURAL_FREQUENCY_HZ, n_apples),
+                rng.uniform(*LEAF_NATURAL_FREQUENCY_HZ, n_leaves),
+            ]
         )
+        self._natural_rad_s = 2.0 * np.pi * frequencies_hz
         sway_m = np.concatenate(
             [
                 rng.uniform(*APPLE_SWAY_AT_REFERENCE_M, n_apples),
@@ -329,35 +327,34 @@ class OrchardDynamics:
         return np.concatenate([[0.0], downwind_m / travel_m_s])
 
     def _reset_to_checkpoint(self, step: int) -> None:
-        """Restart the integration from the stored state at ``step`` (0: everything at rest)."""
-        n_axes = len(self._natural_per_axis)
-        if step == 0:
-            self._angle, self._rate = np.zeros(n_axes), np.zeros(n_axes)
-        else:
-            self._angle, self._rate = self._checkpoints[step]
+        """Restart the integration from the modal state stored at ``step`` (0: all at rest)."""
+        self._modal = self._checkpoints[step]
         self._grid_step = step
         self._block_index = -1
-        self._block_accel = np.zeros((0, n_axes))
 
     def _advance_to(self, target_step: int) -> None:
         """Integrate the grid state forward to ``target_step``, first rewinding if it is past."""
         if target_step < self._grid_step:
             self._reset_to_checkpoint((target_step // CHECKPOINT_STEPS) * CHECKPOINT_STEPS)
+        one_step = self._one_grid_step
         while self._grid_step < target_step:
-            self._angle, self._rate = self._step.step(
-                self._angle, self._rate, self._accel_at(self._grid_step)
-            )
-            self._grid_step += 1
-            if self._grid_step % CHECKPOINT_STEPS == 0:
-                self._checkpoints[self._grid_step] = (self._angle, self._rate)
+            block_start = (self._grid_step // BLOCK_STEPS) * BLOCK_STEPS
+            block_end = min(target_step, block_start + BLOCK_STEPS)
+            accel = self._accel_block(self._grid_step)
+            modal = self._modal
+            for row in accel[self._grid_step - block_start : block_end - block_start]:
+                modal = one_step.growth * modal + one_step.gain * row
+            self._modal, self._grid_step = modal, block_end
+            if block_end % CHECKPOINT_STEPS == 0:
+                self._checkpoints[block_end] = modal
 
-    def _accel_at(self, step: int) -> np.ndarray:
-        """Wind forcing (rad/s^2, per axis) held during grid step ``step``."""
+    def _accel_block(self, step: int) -> np.ndarray:
+        """Wind forcing (BLOCK_STEPS, 2 N) in rad/s^2 of the block holding grid step ``step``."""
         block = step // BLOCK_STEPS
         if block != self._block_index:
             self._block_accel = self._block_forcing(block)
             self._block_index = block
-        return self._block_accel[step - block * BLOCK_STEPS]
+        return self._block_accel
 
     def _block_forcing(self, block: int) -> np.ndarray:
         """Forcing (BLOCK_STEPS, 2 N) of every pendulum axis over one block of steps."""
@@ -389,15 +386,15 @@ class OrchardDynamics:
 
 
 def _rotation_matrices(rotation_vectors: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3) (rad): I + a K + b K^2, with
-    a = sin(t)/t and b = (1 - cos t)/t^2 written in cancellation-free form; K = 0 gives I exactly."""
+    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3) (rad): I + a K + b K^2 with
+    a = sin(t)/t, b = (1 - cos t)/t^2 in cancellation-free form; K = 0 gives I exactly."""
     angles = np.linalg.norm(rotation_vectors, axis=1)
-    a = np.sinc(angles / np.pi)
-    b = 0.5 * np.sinc(angles / (2.0 * np.pi)) ** 2
-    x, y, z = rotation_vectors.T
-    zero = np.zeros_like(x)
-    skew = np.stack(
-        [np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)],
-        axis=1,
-    )
+    swinging = angles > 0.0
+    safe = np.where(swinging, angles, 1.0)
+    a = np.where(swinging, np.sin(safe) / safe, 1.0)
+    b = np.where(swinging, 2.0 * np.sin(0.5 * safe) ** 2 / (safe * safe), 0.5)
+    skew = np.zeros((len(rotation_vectors), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2] = -rotation_vectors[:, 2], rotation_vectors[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = rotation_vectors[:, 2], -rotation_vectors[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = -rotation_vectors[:, 1], rotation_vectors[:, 0]
     return np.eye(3) + a[:, None, None] * skew + b[:, None, None] * (skew @ skew)

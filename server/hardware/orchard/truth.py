@@ -1,4 +1,4 @@
-"""Analytic ground truth of a simulated frame: where every apple's image is and how much of it shows.
+"""Analytic ground truth of a simulated frame: where each apple's image is and how much of it shows.
 
 Everything here is closed-form geometry on the posed scene, independent of the renderer, so that
 tests and benchmarks can score the tracker (and the renderer) against it. An apple's visibility is
@@ -65,24 +65,30 @@ def limb_points_cam(center_cam_m: np.ndarray, radius_m: float, n_points: int) ->
     The limb is the circle of tangency of the cone from the camera centre: its centre lies at
     C (1 - R^2 / |C|^2) and its radius is R sqrt(|C|^2 - R^2) / |C|, in the plane normal to C.
     """
-    center = np.asarray(center_cam_m, dtype=float)
-    distance_sq = float(center @ center)
-    if distance_sq <= radius_m * radius_m:
+    center = np.asarray(center_cam_m, dtype=float).reshape(1, 3)
+    if float(center[0] @ center[0]) <= radius_m * radius_m:
         raise ValueError("the camera is inside the sphere: it has no limb")
-    direction = center / np.sqrt(distance_sq)
-    first_axis = np.cross([0.0, 1.0, 0.0], direction)
-    if np.linalg.norm(first_axis) < 1e-9:
-        first_axis = np.cross([1.0, 0.0, 0.0], direction)
-    first_axis /= np.linalg.norm(first_axis)
-    second_axis = np.cross(direction, first_axis)
-    circle_center = center * (1.0 - radius_m * radius_m / distance_sq)
-    circle_radius = radius_m * np.sqrt(distance_sq - radius_m * radius_m) / np.sqrt(distance_sq)
+    return _limb_points(center, np.array([radius_m], dtype=float), n_points)[0]
+
+
+def _limb_points(centers_cam: np.ndarray, radii: np.ndarray, n_points: int) -> np.ndarray:
+    """Limb samples (A, n, 3) of spheres (A, 3) / (A,) that all lie outside the camera centre.
+
+    The first in-plane axis is Y x C (X x C when C is along Y), so an apple on the optical axis
+    starts its samples on the image's +x side and runs towards +y."""
+    distance_sq = np.einsum("aj,aj->a", centers_cam, centers_cam)
+    directions = centers_cam / np.sqrt(distance_sq)[:, None]
+    first_axes = np.cross([0.0, 1.0, 0.0], directions)
+    along_y = np.linalg.norm(first_axes, axis=1) < 1e-9
+    first_axes[along_y] = np.cross([1.0, 0.0, 0.0], directions[along_y])
+    first_axes /= np.linalg.norm(first_axes, axis=1, keepdims=True)
+    second_axes = np.cross(directions, first_axes)
+    circle_centers = centers_cam * (1.0 - radii * radii / distance_sq)[:, None]
+    circle_radii = radii * np.sqrt(distance_sq - radii * radii) / np.sqrt(distance_sq)
     angles = np.linspace(0.0, 2.0 * np.pi, n_points, endpoint=False)
-    return (
-        circle_center
-        + circle_radius * np.cos(angles)[:, None] * first_axis
-        + circle_radius * np.sin(angles)[:, None] * second_axis
-    )
+    cos = circle_radii[:, None, None] * np.cos(angles)[None, :, None]
+    sin = circle_radii[:, None, None] * np.sin(angles)[None, :, None]
+    return circle_centers[:, None, :] + cos * first_axes[:, None, :] + sin * second_axes[:, None, :]
 
 
 def compute_truth(
@@ -97,21 +103,16 @@ def compute_truth(
     T_cam_base = invert_transform(T_base_cam)
     centers_cam = transform_points(T_cam_base, state.apple_centers_m).reshape(-1, 3)
     radii = np.array([apple.radius_m for apple in scene.apples], dtype=float)
-    projectable = (centers_cam[:, 2] > radii) if len(radii) else np.zeros(0, dtype=bool)
+    projectable = centers_cam[:, 2] > radii
     limb_points = _limb_points_of_projectable(centers_cam, radii, projectable, n_boundary_points)
     visible = _inside_image(limb_points, intrinsics) & ~_occluded(
         scene, state, T_cam_base, centers_cam, radii, projectable, limb_points
     )
     apples = tuple(
-        _apple_truth(
-            scene.apples[i].apple_id,
-            centers_cam[i],
-            radii[i],
-            bool(projectable[i]),
-            visible[i],
-            intrinsics,
+        _apple_truth(apple.apple_id, center, radius, bool(shown), limb_visible, intrinsics)
+        for apple, center, radius, shown, limb_visible in zip(
+            scene.apples, centers_cam, radii, projectable, visible, strict=True
         )
-        for i in range(len(scene.apples))
     )
     return FrameTruth(
         t_s=state.t_s,
@@ -153,8 +154,8 @@ def _limb_points_of_projectable(
     """Limb samples (A, n, 3) of every apple; rows of non-projectable apples are placeholders at
     Z = 1 m on the axis (their visibility is discarded)."""
     points = np.tile(np.array([0.0, 0.0, 1.0]), (len(radii), n_points, 1))
-    for i in np.flatnonzero(projectable):
-        points[i] = limb_points_cam(centers_cam[i], radii[i], n_points)
+    if np.any(projectable):
+        points[projectable] = _limb_points(centers_cam[projectable], radii[projectable], n_points)
     return points
 
 

@@ -1,0 +1,349 @@
+"""Benchmark the apple candidate detector on real orchard photographs with circle ground truth.
+
+    .venv/bin/python benchmarks/detector_real.py --data /work/shared/data/real-apples
+
+Scores `detect_candidates` and `plain_hough_baseline` on each dataset folder (fuji_sfm,
+acfr_samples) with the dataset README's rule: a detection matches a ground-truth circle when the
+centre distance is < 0.5 r_gt and |r - r_gt| < 0.35 r_gt, one-to-one, greedy by centre distance;
+apples cut by the image border are don't-care (a detection matched to one counts neither way).
+Prints a table, writes JSON (precision, recall, F1, mean centre and radius errors in px, median
+ms per image) and a picture of a few images with ground truth and detections. OpenCV runs on one
+thread by default, so the timings are single-core. A last row times the detector on 640 x 480
+frames (the Xtion's colour stream) with the radius range of the paper's working distances.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from rich.console import Console
+from rich.progress import track
+from rich.table import Table
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from server.engine.camera import CameraIntrinsics  # noqa: E402
+from server.engine.detector import (  # noqa: E402
+    Candidate,
+    DetectorConfig,
+    detect_candidates,
+    plain_hough_baseline,
+)
+
+DATASETS = ("fuji_sfm", "acfr_samples")
+CENTRE_TOLERANCE = 0.5
+"""A match needs centre distance < 0.5 r_gt (the dataset README's rule)."""
+RADIUS_TOLERANCE = 0.35
+"""A match needs |r - r_gt| < 0.35 r_gt."""
+SERVO_DISTANCES_M = (0.15, 1.0)
+"""Camera-to-apple distances (m) of the 640 x 480 timing row: from the inspection pose to about
+twice the paper's 0.5 m start distance."""
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+Method = Callable[[np.ndarray, DetectorConfig], list[Candidate]]
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """One annotated apple (px); border apples are don't-care."""
+
+    x_px: float
+    y_px: float
+    r_px: float
+    touches_border: bool
+
+
+@dataclass
+class Tally:
+    """Match counts and errors of one method on one dataset."""
+
+    true_positives: int = 0
+    false_positives: int = 0
+    false_negatives: int = 0
+    centre_errors_px: list[float] = field(default_factory=list)
+    radius_errors_px: list[float] = field(default_factory=list)
+    ms_per_image: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float | int]:
+        tp, fp, fn = self.true_positives, self.false_positives, self.false_negatives
+        precision = tp / (tp + fp) if tp + fp else 0.0
+        recall = tp / (tp + fn) if tp + fn else 0.0
+        f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+        return {
+            "images": len(self.ms_per_image),
+            "true_positives": tp,
+            "false_positives": fp,
+            "false_negatives": fn,
+            "precision": precision,
+            "recall": recall,
+            "f1": f1,
+            "mean_centre_error_px": _mean(self.centre_errors_px),
+            "mean_radius_error_px": _mean(self.radius_errors_px),
+            "median_ms_per_image": statistics.median(self.ms_per_image),
+        }
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else math.nan
+
+
+def detector(image: np.ndarray, config: DetectorConfig) -> list[Candidate]:
+    return detect_candidates(image, config)
+
+
+def baseline(image: np.ndarray, config: DetectorConfig) -> list[Candidate]:
+    return plain_hough_baseline(image, config.min_radius_px, config.max_radius_px)
+
+
+METHODS: dict[str, Method] = {"detector": detector, "plain_hough_baseline": baseline}
+
+
+def load_ground_truth(dataset_dir: Path) -> dict[str, list[GroundTruth]]:
+    """Circles per image name, from the dataset's circles.csv."""
+    circles: dict[str, list[GroundTruth]] = {}
+    with (dataset_dir / "circles.csv").open(newline="") as file:
+        for row in csv.DictReader(file):
+            circles.setdefault(row["image"], []).append(
+                GroundTruth(
+                    float(row["cx"]),
+                    float(row["cy"]),
+                    float(row["r"]),
+                    row["touches_border"].strip() == "1",
+                )
+            )
+    return circles
+
+
+def match(
+    detections: list[Candidate], truths: list[GroundTruth]
+) -> list[tuple[int, int, float]]:
+    """One-to-one matches (detection index, truth index, centre distance px), greedy by
+    distance among the pairs within the centre and radius tolerances."""
+    pairs = []
+    for i, d in enumerate(detections):
+        for j, g in enumerate(truths):
+            distance = math.hypot(d.x_px - g.x_px, d.y_px - g.y_px)
+            if distance < CENTRE_TOLERANCE * g.r_px and abs(d.r_px - g.r_px) < (
+                RADIUS_TOLERANCE * g.r_px
+            ):
+                pairs.append((distance, i, j))
+    used_detections: set[int] = set()
+    used_truths: set[int] = set()
+    matches = []
+    for distance, i, j in sorted(pairs):
+        if i not in used_detections and j not in used_truths:
+            used_detections.add(i)
+            used_truths.add(j)
+            matches.append((i, j, distance))
+    return matches
+
+
+def score_image(
+    tally: Tally, detections: list[Candidate], truths: list[GroundTruth]
+) -> list[tuple[int, int, float]]:
+    """Add one image's outcome to the tally; returns the matches for drawing."""
+    matches = match(detections, truths)
+    for i, j, distance in matches:
+        if truths[j].touches_border:
+            continue
+        tally.true_positives += 1
+        tally.centre_errors_px.append(distance)
+        tally.radius_errors_px.append(abs(detections[i].r_px - truths[j].r_px))
+    tally.false_positives += len(detections) - len(matches)
+    matched_truths = {j for _, j, _ in matches}
+    tally.false_negatives += sum(
+        1 for j, g in enumerate(truths) if not g.touches_border and j not in matched_truths
+    )
+    return matches
+
+
+def timed(method: Method, image: np.ndarray, config: DetectorConfig) -> tuple[list, float]:
+    start = time.perf_counter()
+    detections = method(image, config)
+    return detections, (time.perf_counter() - start) * 1000.0
+
+
+@dataclass
+class Drawn:
+    """What the picture shows of one image."""
+
+    name: str
+    image: np.ndarray
+    truths: list[GroundTruth]
+    detections: list[Candidate]
+    matches: list[tuple[int, int, float]]
+
+
+def evaluate_dataset(
+    dataset_dir: Path, console: Console
+) -> tuple[dict[str, dict], list[Drawn]]:
+    truths_by_image = load_ground_truth(dataset_dir)
+    tallies = {name: Tally() for name in METHODS}
+    drawn: list[Drawn] = []
+    for image_name in track(
+        sorted(truths_by_image), description=f"{dataset_dir.name:>14}", console=console
+    ):
+        image = cv2.imread(str(dataset_dir / "images" / image_name), cv2.IMREAD_COLOR)
+        if image is None:
+            raise SystemExit(f"cannot read {dataset_dir / 'images' / image_name}")
+        config = DetectorConfig.for_image(image.shape[1], image.shape[0])
+        truths = truths_by_image[image_name]
+        for method_name, method in METHODS.items():
+            detections, ms = timed(method, image, config)
+            tallies[method_name].ms_per_image.append(ms)
+            matches = score_image(tallies[method_name], detections, truths)
+            if method_name == "detector":
+                drawn.append(Drawn(image_name, image, truths, detections, matches))
+    return {name: tally.summary() for name, tally in tallies.items()}, drawn
+
+
+def time_servo_frames(frames: list[np.ndarray], repeats: int) -> dict[str, float]:
+    """Median ms of one full-image candidate search on 640 x 480 frames, Xtion radius range."""
+    camera = CameraIntrinsics()
+    config = DetectorConfig.for_camera(camera.fx_px, *SERVO_DISTANCES_M)
+    times = []
+    for frame in frames:
+        small = cv2.resize(frame, (camera.width_px, camera.height_px), interpolation=cv2.INTER_AREA)
+        for _ in range(repeats):
+            times.append(timed(detector, small, config)[1])
+    return {
+        "frames": len(frames),
+        "repeats": repeats,
+        "min_radius_px": config.min_radius_px,
+        "max_radius_px": config.max_radius_px,
+        "median_ms": statistics.median(times),
+        "max_ms": max(times),
+    }
+
+
+def draw_tile(entry: Drawn, tile_px: int) -> np.ndarray:
+    """Ground truth (cyan, border apples grey), matched detections (green), unmatched (red)."""
+    image = entry.image.copy()
+    thickness = max(1, round(max(image.shape[:2]) / 300))
+    for g in entry.truths:
+        colour = (160, 160, 160) if g.touches_border else (255, 255, 0)
+        cv2.circle(image, (round(g.x_px), round(g.y_px)), round(g.r_px), colour, thickness)
+    matched = {i for i, _, _ in entry.matches}
+    for i, d in enumerate(entry.detections):
+        colour = (0, 220, 0) if i in matched else (0, 0, 255)
+        centre = (round(d.x_px), round(d.y_px))
+        cv2.circle(image, centre, round(d.r_px), colour, thickness)
+        cv2.drawMarker(image, centre, colour, cv2.MARKER_CROSS, 4 * thickness, thickness)
+    scale = tile_px / max(image.shape[:2])
+    image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    tile = np.zeros((tile_px, tile_px, 3), np.uint8)
+    tile[: image.shape[0], : image.shape[1]] = image
+    cv2.putText(tile, entry.name, (6, tile_px - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255,) * 3, 1)
+    return tile
+
+
+def write_picture(drawn: list[Drawn], path: Path, columns: int = 3, tile_px: int = 420) -> None:
+    tiles = [draw_tile(entry, tile_px) for entry in drawn]
+    while len(tiles) % columns:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.hstack(tiles[i : i + columns]) for i in range(0, len(tiles), columns)]
+    legend = np.zeros((28, rows[0].shape[1], 3), np.uint8)
+    cv2.putText(
+        legend,
+        "cyan: ground truth   grey: border (don't care)   green: matched detection   red: false",
+        (6, 19),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.5,
+        (255, 255, 255),
+        1,
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.vstack([legend, *rows]))
+
+
+def pick_for_picture(drawn: list[Drawn], count: int) -> list[Drawn]:
+    """Evenly spaced images of one dataset (deterministic)."""
+    if len(drawn) <= count:
+        return drawn
+    step = len(drawn) / count
+    return [drawn[int(i * step)] for i in range(count)]
+
+
+def print_table(console: Console, results: dict[str, dict[str, dict]]) -> None:
+    table = Table(title="Apple candidates on real orchard photographs")
+    for heading in ("dataset", "method", "P", "R", "F1", "centre px", "radius px", "ms/img"):
+        table.add_column(heading, justify="right" if len(heading) < 10 else "left")
+    for dataset, methods in results.items():
+        for method, m in methods.items():
+            table.add_row(
+                dataset,
+                method,
+                f"{m['precision']:.3f}",
+                f"{m['recall']:.3f}",
+                f"{m['f1']:.3f}",
+                f"{m['mean_centre_error_px']:.2f}",
+                f"{m['mean_radius_error_px']:.2f}",
+                f"{m['median_ms_per_image']:.1f}",
+            )
+    console.print(table)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, help="the real-apples folder")
+    parser.add_argument("--json-out", type=Path, default=RESULTS_DIR / "detector_real.json")
+    parser.add_argument("--png-out", type=Path, default=RESULTS_DIR / "detector_real.png")
+    parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1)")
+    parser.add_argument("--servo-repeats", type=int, default=3, help="runs per 640x480 frame")
+    args = parser.parse_args(argv)
+    cv2.setNumThreads(args.threads)
+    console = Console()
+    present = [name for name in DATASETS if (args.data / name / "circles.csv").is_file()]
+    if not present:
+        raise SystemExit(f"no dataset folder with circles.csv under {args.data}")
+    results: dict[str, dict[str, dict]] = {}
+    picture: list[Drawn] = []
+    frames: list[np.ndarray] = []
+    for name in present:
+        results[name], drawn = evaluate_dataset(args.data / name, console)
+        picture += pick_for_picture(drawn, 4 if name == "fuji_sfm" else 2)
+        frames += [entry.image for entry in drawn] if name == "fuji_sfm" else []
+    print_table(console, results)
+    servo = time_servo_frames(frames, args.servo_repeats) if frames else None
+    if servo:
+        console.print(
+            f"640x480 frame, radii {servo['min_radius_px']:.1f}-{servo['max_radius_px']:.1f} px: "
+            f"median {servo['median_ms']:.1f} ms, max {servo['max_ms']:.1f} ms "
+            f"({args.threads} OpenCV thread(s))"
+        )
+    report = {
+        "data": str(args.data),
+        "scoring": {"centre_tolerance": CENTRE_TOLERANCE, "radius_tolerance": RADIUS_TOLERANCE},
+        "detector_config": "DetectorConfig.for_image(width, height)",
+        "example_config_1024px": asdict(DetectorConfig.for_image(1024, 1024)),
+        "opencv_threads": args.threads,
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+            "opencv": cv2.__version__,
+        },
+        "results": results,
+        "servo_frame_640x480": servo,
+    }
+    args.json_out.parent.mkdir(parents=True, exist_ok=True)
+    args.json_out.write_text(json.dumps(report, indent=2) + "\n")
+    write_picture(picture, args.png_out)
+    console.print(f"wrote {args.json_out} and {args.png_out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
