@@ -139,7 +139,10 @@ class DecisionMatrix:
         return ordered[: self.config.max_candidates]
 
     def update(self, candidates: Sequence[CircleCandidate]) -> Selection | None:
-        """One cycle: add the weighted kernels of the best candidates; select when max D > T."""
+        """One cycle: add the weighted kernels of the best candidates; select when max D > T.
+
+        The selected apple is the candidate of this cycle at D's peak (within its radius); when
+        the peak's apple was missed in this frame, the selection waits for the next cycle."""
         ranked = self.ranked(candidates)
         self.cycles += 1
         for candidate, weight in zip(ranked, rank_weights(len(ranked)), strict=True):
@@ -148,6 +151,8 @@ class DecisionMatrix:
         if peak_value <= self.config.threshold or not ranked:
             return None
         chosen = min(ranked, key=lambda c: np.hypot(c.x_px - peak_x, c.y_px - peak_y))
+        if np.hypot(chosen.x_px - peak_x, chosen.y_px - peak_y) > chosen.r_px:
+            return None
         return Selection(chosen, peak_value, peak_x, peak_y, self.cycles)
 
     def reinforce(self, x_px: float, y_px: float, r_px: float, decay: float) -> None:

@@ -1,0 +1,201 @@
+"""Robust ellipse fitting to boundary points: RANSAC on 5-point conics, refined by least squares.
+
+The paper fits the target's boundary (its longest chain-code contour) with RANSAC so that points
+that do not belong to the apple's outline (defects, holes, a leaf's edge, a specular blob) are
+rejected. Hypotheses are exact conics through 5 random points, solved for all hypotheses at once
+(batched SVD); points are scored by their Sampson distance (first-order geometric distance, px);
+the best hypothesis's inliers are refitted with OpenCV's least-squares ellipse fit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from server.engine.features import Ellipse
+
+MIN_POINTS = 6
+
+
+@dataclass(frozen=True)
+class RansacConfig:
+    """RANSAC parameters: hypotheses per fit, inlier distance (px), and the sanity gate."""
+
+    iterations: int = 160
+    inlier_threshold_px: float = 1.5
+    min_axis_ratio: float = 0.5
+    refine_rounds: int = 2
+
+
+@dataclass(frozen=True)
+class EllipseFit:
+    """A fitted ellipse (px) with the points that support it."""
+
+    ellipse: Ellipse
+    inliers: np.ndarray
+    inlier_ratio: float
+
+
+def conic_from_points(points: np.ndarray) -> np.ndarray:
+    """Conic coefficients (A, B, C, D, E, F), unit norm, through five points (5, 2) or batched
+    (K, 5, 2): A x^2 + B x y + C y^2 + D x + E y + F = 0."""
+    x, y = points[..., 0], points[..., 1]
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1)
+    _, _, vt = np.linalg.svd(design)
+    return vt[..., -1, :]
+
+
+def sampson_distance(conics: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """|f(p)| / |grad f(p)| for conics (K, 6) and points (N, 2): (K, N), in point units."""
+    A, B, C, D, E, F = (conics[:, i : i + 1] for i in range(6))
+    x, y = points[:, 0][None, :], points[:, 1][None, :]
+    value = A * x * x + B * x * y + C * y * y + D * x + E * y + F
+    gx = 2 * A * x + B * y + D
+    gy = B * x + 2 * C * y + E
+    return np.abs(value) / np.maximum(np.hypot(gx, gy), 1e-12)
+
+
+def ellipse_from_conic(conic: np.ndarray) -> Ellipse | None:
+    """The ellipse a conic describes, or None for a hyperbola, parabola or empty conic."""
+    A, B, C, D, E, F = conic
+    M = np.array([[A, B / 2.0], [B / 2.0, C]])
+    if np.linalg.det(M) <= 0.0:
+        return None
+    centre = np.linalg.solve(M, -0.5 * np.array([D, E]))
+    value_at_centre = F + 0.5 * (D * centre[0] + E * centre[1])
+    eigenvalues, eigenvectors = np.linalg.eigh(M / -value_at_centre)
+    if eigenvalues[0] <= 0.0:
+        return None
+    semi_axes = 1.0 / np.sqrt(eigenvalues)
+    major = eigenvectors[:, 0]
+    angle = float(np.arctan2(major[1], major[0]))
+    if angle <= -np.pi / 2:
+        angle += np.pi
+    elif angle > np.pi / 2:
+        angle -= np.pi
+    return Ellipse(
+        float(centre[0]), float(centre[1]), float(semi_axes[0]), float(semi_axes[1]), angle
+    )
+
+
+def ellipse_to_conic(ellipse: Ellipse) -> np.ndarray:
+    """Conic coefficients (unit norm) of an ellipse."""
+    c, s = np.cos(ellipse.angle_rad), np.sin(ellipse.angle_rad)
+    a2, b2 = ellipse.semi_major**2, ellipse.semi_minor**2
+    A = c * c / a2 + s * s / b2
+    B = 2.0 * c * s * (1.0 / a2 - 1.0 / b2)
+    C = s * s / a2 + c * c / b2
+    x0, y0 = ellipse.xc, ellipse.yc
+    D = -2.0 * A * x0 - B * y0
+    E = -B * x0 - 2.0 * C * y0
+    F = A * x0 * x0 + B * x0 * y0 + C * y0 * y0 - 1.0
+    conic = np.array([A, B, C, D, E, F])
+    return conic / np.linalg.norm(conic)
+
+
+def least_squares_ellipse(points: np.ndarray) -> Ellipse | None:
+    """OpenCV's least-squares ellipse through >= 6 points (px), as an :class:`Ellipse`."""
+    if len(points) < MIN_POINTS:
+        return None
+    (xc, yc), (width, height), angle_deg = cv2.fitEllipseDirect(points.astype(np.float32))
+    if not (np.isfinite([xc, yc, width, height]).all() and width > 0 and height > 0):
+        return None
+    angle = np.radians(angle_deg)
+    major, minor = width / 2.0, height / 2.0
+    if height > width:
+        major, minor = minor, major
+        angle += np.pi / 2
+    angle = float((angle + np.pi / 2) % np.pi - np.pi / 2)
+    return Ellipse(float(xc), float(yc), float(major), float(minor), angle)
+
+
+def ransac_ellipse(
+    points: np.ndarray,
+    rng: np.random.Generator,
+    config: RansacConfig,
+    prior: Ellipse | None = None,
+    gate_px: float = np.inf,
+) -> EllipseFit | None:
+    """The ellipse best supported by ``points`` (N, 2) px, or None.
+
+    With a ``prior`` (the predicted target), hypotheses whose centre lies farther than
+    ``gate_px`` from the prior's centre or whose mean radius differs by more than a factor 1.5
+    are discarded: the fit must describe the tracked apple, not a neighbour whose outline happens
+    to be in the same boundary.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) < MIN_POINTS:
+        return None
+    origin = points.mean(axis=0)
+    scale = max(float(np.abs(points - origin).max()), 1.0)
+    unit = (points - origin) / scale
+    samples = rng.integers(0, len(points), size=(config.iterations, 5))
+    conics = conic_from_points(unit[samples])
+    valid = _plausible(conics, config, prior, gate_px, origin, scale)
+    if not valid.any():
+        return None
+    distances = sampson_distance(conics[valid], unit) * scale
+    support = (distances < config.inlier_threshold_px).sum(axis=1)
+    best = int(np.argmax(support))
+    inliers = distances[best] < config.inlier_threshold_px
+    return _refine(points, inliers, config)
+
+
+def conic_geometry(conics: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Batched shape of conics (K, 6): centres (K, 2), semi-axes major/minor (K,) and whether
+    each is a real ellipse (the closed form of :func:`ellipse_from_conic`, vectorised)."""
+    A, B, C, D, E, F = (conics[:, i] for i in range(6))
+    det = A * C - B * B / 4.0
+    safe_det = np.where(np.abs(det) > 1e-15, det, 1e-15)
+    cx = (-D * C / 2.0 + E * B / 4.0) / safe_det
+    cy = (-E * A / 2.0 + D * B / 4.0) / safe_det
+    value_at_centre = F + 0.5 * (D * cx + E * cy)
+    safe_value = np.where(np.abs(value_at_centre) > 1e-15, value_at_centre, 1e-15)
+    half_trace = (A + C) / 2.0
+    spread = np.sqrt(((A - C) / 2.0) ** 2 + B * B / 4.0)
+    lam_small = (half_trace - spread) / -safe_value
+    lam_large = (half_trace + spread) / -safe_value
+    is_ellipse = (det > 0) & (np.minimum(lam_small, lam_large) > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        axis_a = 1.0 / np.sqrt(np.abs(lam_small))
+        axis_b = 1.0 / np.sqrt(np.abs(lam_large))
+    major, minor = np.maximum(axis_a, axis_b), np.minimum(axis_a, axis_b)
+    return np.column_stack([cx, cy]), major, minor, is_ellipse
+
+
+def _plausible(
+    conics: np.ndarray,
+    config: RansacConfig,
+    prior: Ellipse | None,
+    gate_px: float,
+    origin: np.ndarray,
+    scale: float,
+) -> np.ndarray:
+    """Which hypotheses are ellipses of a sane shape (and near the prior, if one is given)."""
+    centres, major, minor, valid = conic_geometry(conics)
+    valid &= minor >= config.min_axis_ratio * major
+    if prior is not None:
+        centres_px = origin + scale * centres
+        radius_px = scale * np.sqrt(major * minor)
+        prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
+        ratio = radius_px / prior_radius
+        valid &= np.hypot(*(centres_px - (prior.xc, prior.yc)).T) <= gate_px
+        valid &= (ratio > 1.0 / 1.5) & (ratio < 1.5)
+    return valid
+
+
+def _refine(points: np.ndarray, inliers: np.ndarray, config: RansacConfig) -> EllipseFit | None:
+    """Least-squares refits on the inliers, re-selecting inliers after each."""
+    ellipse = None
+    for _ in range(config.refine_rounds):
+        candidate = least_squares_ellipse(points[inliers])
+        if candidate is None:
+            break
+        ellipse = candidate
+        distances = sampson_distance(ellipse_to_conic(ellipse)[None, :], points)[0]
+        inliers = distances < config.inlier_threshold_px
+    if ellipse is None or inliers.sum() < MIN_POINTS:
+        return None
+    return EllipseFit(ellipse, points[inliers], float(inliers.mean()))

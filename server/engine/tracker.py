@@ -1,0 +1,390 @@
+"""The paper's feature tracker: select the target apple, then follow its outline frame by frame.
+
+States (each transition carries a reason):
+
+- SEARCHING: no target yet; every frame the adaptive Hough detector searches the whole image and
+  the decision matrix D accumulates its candidates. The first cycle moves to SELECTING.
+- SELECTING: D grows until max D > T (2 to 5 cycles); the target is then the candidate at D's
+  peak. If the operator must confirm, the tracker waits (still updating D) until confirmed.
+- TRACKING: a circular ROI around the predicted target is the search space. Inside it the apple's
+  colour membership is thresholded, its boundaries are traced as OpenCV contours without
+  approximation (the Freeman chain code), the contour that belongs to the target is kept and an
+  ellipse is fitted to it with RANSAC (leaf edges, holes and specular blobs are outliers). The
+  fit must stay consistent with the prediction (position and size), so that the tracker never
+  silently switches to a neighbouring apple.
+- LOST: the target was not found in the ROI; the ROI grows step by step around the last known
+  position; once it covers the whole image D is reset at the last known position and the
+  tracker searches again.
+
+Everything here is pure computation: frames and their time (s) come in as arguments.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+
+from server.engine.camera import CameraIntrinsics
+from server.engine.decision import DecisionConfig, DecisionMatrix, Expectation, Selection
+from server.engine.detector import Candidate, DetectorConfig, detect_candidates, fruit_probability
+from server.engine.ellipse_fit import EllipseFit, RansacConfig, ransac_ellipse
+from server.engine.features import Ellipse
+
+BLACK_FRAME_MEAN_DN = 4.0
+SATURATED_FRAME_MEAN_DN = 250.0
+
+
+class TrackerState(enum.StrEnum):
+    """Where the tracker is in its cycle."""
+
+    SEARCHING = "SEARCHING"
+    SELECTING = "SELECTING"
+    TRACKING = "TRACKING"
+    LOST = "LOST"
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracking parameters (lengths relative to the target's radius unless in px)."""
+
+    roi_scale: float = 1.6
+    roi_growth: float = 1.5
+    membership_threshold: float = 0.5
+    annulus_inner: float = 0.6
+    annulus_outer: float = 1.45
+    gate_scale: float = 0.5
+    min_gate_px: float = 12.0
+    max_radius_change: float = 1.35
+    min_visible_fraction: float = 0.3
+    decision_decay: float = 0.8
+    five_dof: bool = False
+    require_confirmation: bool = False
+    seed: int = 0
+    ransac: RansacConfig = field(default_factory=RansacConfig)
+
+
+@dataclass(frozen=True)
+class Roi:
+    """A circular region of interest (px)."""
+
+    x_px: float
+    y_px: float
+    radius_px: float
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """What one frame gave: the state and why, and the target's features if it was found.
+
+    ``features_px`` is (x0, y0, n20, n11, n02) in px / px^2; ``features`` the same in normalised
+    coordinates (see ``server.engine.features``). ``visible_fraction`` is the share of the fitted
+    ellipse's perimeter supported by boundary points, ``inlier_ratio`` the share of the used
+    boundary points that lie on it.
+    """
+
+    t_s: float
+    state: TrackerState
+    reason: str
+    ellipse_px: Ellipse | None = None
+    features_px: np.ndarray | None = None
+    features: np.ndarray | None = None
+    inlier_ratio: float = 0.0
+    visible_fraction: float = 0.0
+    roi: Roi | None = None
+    candidates: tuple[Candidate, ...] = ()
+    selection: Candidate | None = None
+    awaiting_confirmation: bool = False
+    cycles: int = 0
+
+    @property
+    def tracked(self) -> bool:
+        """Whether this frame produced features of the target."""
+        return self.features is not None
+
+
+def validate_frame(image_bgr: object, intrinsics: CameraIntrinsics) -> str | None:
+    """Why a frame cannot be used (None if it can): wrong type, shape or dtype, black, saturated."""
+    if not isinstance(image_bgr, np.ndarray):
+        return f"frame is a {type(image_bgr).__name__}, not an image array"
+    expected = (intrinsics.height_px, intrinsics.width_px, 3)
+    if image_bgr.shape != expected:
+        return f"frame has shape {image_bgr.shape}, expected {expected}"
+    if image_bgr.dtype != np.uint8:
+        return f"frame has dtype {image_bgr.dtype}, expected uint8"
+    mean = float(np.mean(cv2.mean(image_bgr)[:3]))
+    if mean < BLACK_FRAME_MEAN_DN:
+        return "frame is black"
+    if mean > SATURATED_FRAME_MEAN_DN:
+        return "frame is saturated"
+    return None
+
+
+def ellipse_features_px(ellipse: Ellipse, five_dof: bool) -> np.ndarray:
+    """(x0, y0, n20, n11, n02) in px of a fitted ellipse; with the paper's 5-DOF hypotheses
+    (a ~ b, alpha = 0) the ellipse is replaced by the circle of the same area."""
+    if five_dof:
+        radius = float(np.sqrt(ellipse.semi_major * ellipse.semi_minor))
+        ellipse = Ellipse(ellipse.xc, ellipse.yc, radius, radius, 0.0)
+    return ellipse.features()
+
+
+def ellipse_perimeter_px(ellipse: Ellipse) -> float:
+    """Ramanujan's approximation of an ellipse's perimeter (px)."""
+    a, b = ellipse.semi_major, ellipse.semi_minor
+    h = ((a - b) / (a + b)) ** 2
+    return float(np.pi * (a + b) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h))))
+
+
+class AppleTracker:
+    """Detector, decision matrix and ROI tracker for one target apple."""
+
+    def __init__(
+        self,
+        intrinsics: CameraIntrinsics,
+        detector_config: DetectorConfig,
+        expected_radius_px: float,
+        config: TrackerConfig | None = None,
+        decision_config: DecisionConfig | None = None,
+    ) -> None:
+        self.intrinsics = intrinsics
+        self.detector_config = detector_config
+        self.config = config or TrackerConfig()
+        self.expected_radius_px = expected_radius_px
+        self.decision = DecisionMatrix(intrinsics.width_px, intrinsics.height_px, decision_config)
+        self.decision.set_principal_point(intrinsics.cx_px, intrinsics.cy_px)
+        self._rng = np.random.default_rng(self.config.seed)
+        self.state = TrackerState.SEARCHING
+        self.reason = "waiting for the first frame"
+        self._target: Ellipse | None = None
+        self._velocity_px_s = np.zeros(2)
+        self._last_t_s: float | None = None
+        self._roi_radius_px = 0.0
+        self._pending: Selection | None = None
+        self._candidates: tuple[Candidate, ...] = ()
+        self.restart()
+
+    def restart(self, x_px: float | None = None, y_px: float | None = None) -> None:
+        """Search again, expecting the target at (x, y) px (default: the principal point)."""
+        x = self.intrinsics.cx_px if x_px is None else x_px
+        y = self.intrinsics.cy_px if y_px is None else y_px
+        self.decision.reset(Expectation(x, y, self.expected_radius_px))
+        self._target = None
+        self._pending = None
+        self._velocity_px_s = np.zeros(2)
+        self._set_state(TrackerState.SEARCHING, f"searching near ({x:.0f}, {y:.0f}) px")
+
+    def pick(self, x_px: float, y_px: float) -> None:
+        """The operator tapped (x, y) px: select the apple there (D restarts at that point)."""
+        if not (np.isfinite(x_px) and np.isfinite(y_px)):
+            raise ValueError("picked point must be finite")
+        self.restart(x_px, y_px)
+        self.reason = f"operator picked ({x_px:.0f}, {y_px:.0f}) px"
+
+    def select_candidate(self, candidate: Candidate) -> None:
+        """The operator chose a candidate outright: track it now."""
+        self._begin_tracking(candidate, "operator selected a candidate")
+
+    def confirm(self) -> bool:
+        """Confirm the pending automatic selection; False if there is none."""
+        if self._pending is None:
+            return False
+        self._begin_tracking(self._pending.candidate, "operator confirmed the selection")
+        return True
+
+    def decision_map(self) -> np.ndarray:
+        """D on its downsampled grid (for display)."""
+        return self.decision.values.copy()
+
+    def process(self, image_bgr: np.ndarray, t_s: float) -> TrackResult:
+        """Run one cycle on a frame taken at t_s (s). Never raises for bad frames: they give LOST
+        (when tracking) or keep the state, with the reason."""
+        problem = validate_frame(image_bgr, self.intrinsics)
+        if problem is not None:
+            if self.state is TrackerState.TRACKING:
+                self._set_state(TrackerState.LOST, problem)
+            else:
+                self.reason = problem
+            return self._result(t_s)
+        if self.state in (TrackerState.SEARCHING, TrackerState.SELECTING):
+            result = self._acquire(image_bgr, t_s)
+        else:
+            result = self._track(image_bgr, t_s)
+        self._last_t_s = t_s
+        return result
+
+    def _acquire(self, image_bgr: np.ndarray, t_s: float) -> TrackResult:
+        self._candidates = tuple(detect_candidates(image_bgr, self.detector_config))
+        selection = self.decision.update(self._candidates)
+        if selection is None:
+            self._set_state(
+                TrackerState.SELECTING,
+                f"cycle {self.decision.cycles}: {len(self._candidates)} candidates, "
+                f"max D {self.decision.peak()[0]:.2f} <= T {self.decision.config.threshold}",
+            )
+            return self._result(t_s)
+        if self.config.require_confirmation:
+            self._pending = selection
+            self._set_state(TrackerState.SELECTING, "selected; waiting for operator confirmation")
+            return self._result(t_s)
+        self._begin_tracking(
+            selection.candidate, f"selected after {selection.cycles} cycles (max D > T)"
+        )
+        return self._track(image_bgr, t_s)
+
+    def _begin_tracking(self, candidate: Candidate, reason: str) -> None:
+        r = candidate.r_px
+        self._target = Ellipse(candidate.x_px, candidate.y_px, r, r, 0.0)
+        self._velocity_px_s = np.zeros(2)
+        self._roi_radius_px = self.config.roi_scale * r
+        self._pending = None
+        self._set_state(TrackerState.TRACKING, reason)
+
+    def _predicted(self, t_s: float) -> Ellipse:
+        assert self._target is not None
+        dt = 0.0 if self._last_t_s is None else max(0.0, t_s - self._last_t_s)
+        dx, dy = self._velocity_px_s * dt
+        return replace(self._target, xc=self._target.xc + dx, yc=self._target.yc + dy)
+
+    def _track(self, image_bgr: np.ndarray, t_s: float) -> TrackResult:
+        prior = self._predicted(t_s)
+        roi = Roi(prior.xc, prior.yc, self._roi_radius_px)
+        fit = self._fit_in_roi(image_bgr, roi, prior)
+        failure = self._inconsistency(fit, prior) if fit is not None else "no outline in the ROI"
+        if failure is not None:
+            return self._lose(t_s, roi, failure)
+        assert fit is not None
+        self._accept(fit, t_s)
+        visible = self._visible_fraction(fit)
+        features_px = ellipse_features_px(fit.ellipse, self.config.five_dof)
+        reason = "tracking" if self.state is TrackerState.TRACKING else "re-acquired in the ROI"
+        self._set_state(TrackerState.TRACKING, reason)
+        return replace(
+            self._result(t_s),
+            ellipse_px=fit.ellipse,
+            features_px=features_px,
+            features=self._normalised(features_px),
+            inlier_ratio=fit.inlier_ratio,
+            visible_fraction=visible,
+            roi=roi,
+        )
+
+    def _lose(self, t_s: float, roi: Roi, failure: str) -> TrackResult:
+        height, width = self.intrinsics.height_px, self.intrinsics.width_px
+        if self._roi_radius_px >= np.hypot(width, height):
+            assert self._target is not None
+            self.restart(self._target.xc, self._target.yc)
+            self.reason = f"ROI covers the image and the target is gone ({failure}); searching"
+            return self._result(t_s)
+        self._roi_radius_px *= self.config.roi_growth
+        self._velocity_px_s = np.zeros(2)
+        self._set_state(TrackerState.LOST, f"{failure}; ROI grown to {self._roi_radius_px:.0f} px")
+        return replace(self._result(t_s), roi=roi)
+
+    def _accept(self, fit: EllipseFit, t_s: float) -> None:
+        assert self._target is not None
+        if (
+            self._last_t_s is not None
+            and t_s > self._last_t_s
+            and self.state is TrackerState.TRACKING
+        ):
+            step = np.array([fit.ellipse.xc - self._target.xc, fit.ellipse.yc - self._target.yc])
+            self._velocity_px_s = 0.5 * self._velocity_px_s + 0.5 * step / (t_s - self._last_t_s)
+        self._target = fit.ellipse
+        radius = np.sqrt(fit.ellipse.semi_major * fit.ellipse.semi_minor)
+        self._roi_radius_px = self.config.roi_scale * radius
+        self.decision.reinforce(fit.ellipse.xc, fit.ellipse.yc, radius, self.config.decision_decay)
+
+    def _fit_in_roi(self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse) -> EllipseFit | None:
+        points = self._boundary_points(image_bgr, roi, prior)
+        if points is None:
+            return None
+        prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
+        gate = max(self.config.gate_scale * prior_radius, self.config.min_gate_px)
+        if self.state is TrackerState.LOST:
+            gate = max(gate, roi.radius_px - prior_radius)
+        return ransac_ellipse(points, self._rng, self.config.ransac, prior=prior, gate_px=gate)
+
+    def _boundary_points(
+        self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse
+    ) -> np.ndarray | None:
+        """Chain-code boundary points (px) of the apple-coloured regions in the ROI that belong
+        to the target: those whose contour runs mostly near the predicted outline."""
+        height, width = image_bgr.shape[:2]
+        x0, x1 = (
+            int(max(0, roi.x_px - roi.radius_px)),
+            int(min(width, roi.x_px + roi.radius_px + 1)),
+        )
+        y0, y1 = (
+            int(max(0, roi.y_px - roi.radius_px)),
+            int(min(height, roi.y_px + roi.radius_px + 1)),
+        )
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return None
+        mask = fruit_probability(image_bgr[y0:y1, x0:x1]) > self.config.membership_threshold
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        mask &= (xx - roi.x_px) ** 2 + (yy - roi.y_px) ** 2 <= roi.radius_px**2
+        contours, _ = cv2.findContours(
+            mask.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0)
+        )
+        return self._target_boundary(contours, prior, (width, height))
+
+    def _target_boundary(
+        self, contours, prior: Ellipse, size: tuple[int, int]
+    ) -> np.ndarray | None:
+        prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
+        inner = self.config.annulus_inner * prior_radius
+        outer = self.config.annulus_outer * prior_radius
+        kept = []
+        for contour in contours:
+            points = contour.reshape(-1, 2).astype(np.float64)
+            on_border = (
+                (points[:, 0] <= 0)
+                | (points[:, 1] <= 0)
+                | (points[:, 0] >= size[0] - 1)
+                | (points[:, 1] >= size[1] - 1)
+            )
+            distance = np.hypot(points[:, 0] - prior.xc, points[:, 1] - prior.yc)
+            near = (distance >= inner) & (distance <= outer) & ~on_border
+            if near.sum() >= 0.3 * len(points) and near.sum() >= 6:
+                kept.append(points[near])
+        if not kept:
+            return None
+        return np.concatenate(kept)
+
+    def _inconsistency(self, fit: EllipseFit, prior: Ellipse) -> str | None:
+        """Why a fit cannot be the tracked apple (None if it can)."""
+        radius = np.sqrt(fit.ellipse.semi_major * fit.ellipse.semi_minor)
+        prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
+        ratio = radius / prior_radius
+        limit = self.config.max_radius_change
+        if self.state is TrackerState.TRACKING and not 1.0 / limit <= ratio <= limit:
+            return f"fitted radius changed by a factor {ratio:.2f}"
+        if self._visible_fraction(fit) < self.config.min_visible_fraction:
+            return f"only {self._visible_fraction(fit):.0%} of the outline visible"
+        return None
+
+    def _visible_fraction(self, fit: EllipseFit) -> float:
+        return float(min(1.0, len(fit.inliers) / ellipse_perimeter_px(fit.ellipse)))
+
+    def _normalised(self, features_px: np.ndarray) -> np.ndarray:
+        xy = self.intrinsics.to_normalised(features_px[:2])
+        moments = self.intrinsics.moments_to_normalised(*features_px[2:])
+        return np.concatenate([xy, moments])
+
+    def _set_state(self, state: TrackerState, reason: str) -> None:
+        self.state = state
+        self.reason = reason
+
+    def _result(self, t_s: float) -> TrackResult:
+        return TrackResult(
+            t_s=t_s,
+            state=self.state,
+            reason=self.reason,
+            candidates=self._candidates,
+            selection=None if self._pending is None else self._pending.candidate,
+            awaiting_confirmation=self._pending is not None,
+            cycles=self.decision.cycles,
+        )
