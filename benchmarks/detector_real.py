@@ -18,9 +18,7 @@ import argparse
 import csv
 import json
 import math
-import platform
 import statistics
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -32,10 +30,9 @@ from rich.console import Console
 from rich.progress import track
 from rich.table import Table
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from server.engine.camera import CameraIntrinsics  # noqa: E402
-from server.engine.detector import (  # noqa: E402
+from server.bench_render import machine_info
+from server.engine.camera import CameraIntrinsics
+from server.engine.detector import (
     Candidate,
     DetectorConfig,
     detect_candidates,
@@ -47,9 +44,9 @@ CENTRE_TOLERANCE = 0.5
 """A match needs centre distance < 0.5 r_gt (the dataset README's rule)."""
 RADIUS_TOLERANCE = 0.35
 """A match needs |r - r_gt| < 0.35 r_gt."""
-SERVO_DISTANCES_M = (0.15, 1.0)
-"""Camera-to-apple distances (m) of the 640 x 480 timing row: from the inspection pose to about
-twice the paper's 0.5 m start distance."""
+SERVO_DISTANCES_M = (0.2, 1.0)
+"""Camera-to-apple distances (m) of the 640 x 480 timing row: from the inspection pose (0.2 m)
+to twice the paper's 0.5 m start distance."""
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 Method = Callable[[np.ndarray, DetectorConfig], list[Candidate]]
@@ -75,8 +72,10 @@ class Tally:
     centre_errors_px: list[float] = field(default_factory=list)
     radius_errors_px: list[float] = field(default_factory=list)
     ms_per_image: list[float] = field(default_factory=list)
+    per_image: dict[str, dict[str, int]] = field(default_factory=dict)
 
-    def summary(self) -> dict[str, float | int]:
+    def summary(self) -> dict[str, object]:
+        """Precision, recall, F1, mean errors (px; None without matches), median ms, counts."""
         tp, fp, fn = self.true_positives, self.false_positives, self.false_negatives
         precision = tp / (tp + fp) if tp + fp else 0.0
         recall = tp / (tp + fn) if tp + fn else 0.0
@@ -92,18 +91,26 @@ class Tally:
             "mean_centre_error_px": _mean(self.centre_errors_px),
             "mean_radius_error_px": _mean(self.radius_errors_px),
             "median_ms_per_image": statistics.median(self.ms_per_image),
+            "per_image": self.per_image,
         }
 
 
-def _mean(values: list[float]) -> float:
-    return float(np.mean(values)) if values else math.nan
+def _mean(values: list[float]) -> float | None:
+    """Mean, or None (JSON null) when there is nothing to average."""
+    return float(np.mean(values)) if values else None
+
+
+def _px(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
 
 
 def detector(image: np.ndarray, config: DetectorConfig) -> list[Candidate]:
+    """The adaptive Hough detector with the image's default radius range."""
     return detect_candidates(image, config)
 
 
 def baseline(image: np.ndarray, config: DetectorConfig) -> list[Candidate]:
+    """Plain cv2.HoughCircles on grey, searched over the same radius range."""
     return plain_hough_baseline(image, config.min_radius_px, config.max_radius_px)
 
 
@@ -126,9 +133,7 @@ def load_ground_truth(dataset_dir: Path) -> dict[str, list[GroundTruth]]:
     return circles
 
 
-def match(
-    detections: list[Candidate], truths: list[GroundTruth]
-) -> list[tuple[int, int, float]]:
+def match(detections: list[Candidate], truths: list[GroundTruth]) -> list[tuple[int, int, float]]:
     """One-to-one matches (detection index, truth index, centre distance px), greedy by
     distance among the pairs within the centre and radius tolerances."""
     pairs = []
@@ -151,25 +156,34 @@ def match(
 
 
 def score_image(
-    tally: Tally, detections: list[Candidate], truths: list[GroundTruth]
+    tally: Tally, name: str, detections: list[Candidate], truths: list[GroundTruth]
 ) -> list[tuple[int, int, float]]:
     """Add one image's outcome to the tally; returns the matches for drawing."""
     matches = match(detections, truths)
+    true_positives = 0
     for i, j, distance in matches:
         if truths[j].touches_border:
             continue
-        tally.true_positives += 1
+        true_positives += 1
         tally.centre_errors_px.append(distance)
         tally.radius_errors_px.append(abs(detections[i].r_px - truths[j].r_px))
-    tally.false_positives += len(detections) - len(matches)
     matched_truths = {j for _, j, _ in matches}
-    tally.false_negatives += sum(
-        1 for j, g in enumerate(truths) if not g.touches_border and j not in matched_truths
-    )
+    counts = {
+        "true_positives": true_positives,
+        "false_positives": len(detections) - len(matches),
+        "false_negatives": sum(
+            1 for j, g in enumerate(truths) if not g.touches_border and j not in matched_truths
+        ),
+    }
+    tally.true_positives += counts["true_positives"]
+    tally.false_positives += counts["false_positives"]
+    tally.false_negatives += counts["false_negatives"]
+    tally.per_image[name] = counts
     return matches
 
 
 def timed(method: Method, image: np.ndarray, config: DetectorConfig) -> tuple[list, float]:
+    """The method's detections and its wall time (ms)."""
     start = time.perf_counter()
     detections = method(image, config)
     return detections, (time.perf_counter() - start) * 1000.0
@@ -186,9 +200,9 @@ class Drawn:
     matches: list[tuple[int, int, float]]
 
 
-def evaluate_dataset(
-    dataset_dir: Path, console: Console
-) -> tuple[dict[str, dict], list[Drawn]]:
+def evaluate_dataset(dataset_dir: Path, console: Console) -> tuple[dict[str, dict], list[Drawn]]:
+    """Both methods on every annotated image of one dataset folder: summaries per method and
+    the detector's outcome per image for the picture."""
     truths_by_image = load_ground_truth(dataset_dir)
     tallies = {name: Tally() for name in METHODS}
     drawn: list[Drawn] = []
@@ -203,10 +217,21 @@ def evaluate_dataset(
         for method_name, method in METHODS.items():
             detections, ms = timed(method, image, config)
             tallies[method_name].ms_per_image.append(ms)
-            matches = score_image(tallies[method_name], detections, truths)
+            matches = score_image(tallies[method_name], image_name, detections, truths)
             if method_name == "detector":
                 drawn.append(Drawn(image_name, image, truths, detections, matches))
     return {name: tally.summary() for name, tally in tallies.items()}, drawn
+
+
+def to_servo_frame(image: np.ndarray, camera: CameraIntrinsics) -> np.ndarray:
+    """The largest centred crop with the camera's aspect ratio, resized to its frame size."""
+    height, width = image.shape[:2]
+    aspect = camera.width_px / camera.height_px
+    crop_w, crop_h = min(width, round(height * aspect)), min(height, round(width / aspect))
+    top, left = (height - crop_h) // 2, (width - crop_w) // 2
+    crop = image[top : top + crop_h, left : left + crop_w]
+    size = (camera.width_px, camera.height_px)
+    return cv2.resize(crop, size, interpolation=cv2.INTER_AREA)
 
 
 def time_servo_frames(frames: list[np.ndarray], repeats: int) -> dict[str, float]:
@@ -215,9 +240,9 @@ def time_servo_frames(frames: list[np.ndarray], repeats: int) -> dict[str, float
     config = DetectorConfig.for_camera(camera.fx_px, *SERVO_DISTANCES_M)
     times = []
     for frame in frames:
-        small = cv2.resize(frame, (camera.width_px, camera.height_px), interpolation=cv2.INTER_AREA)
+        servo_frame = to_servo_frame(frame, camera)
         for _ in range(repeats):
-            times.append(timed(detector, small, config)[1])
+            times.append(timed(detector, servo_frame, config)[1])
     return {
         "frames": len(frames),
         "repeats": repeats,
@@ -250,6 +275,7 @@ def draw_tile(entry: Drawn, tile_px: int) -> np.ndarray:
 
 
 def write_picture(drawn: list[Drawn], path: Path, columns: int = 3, tile_px: int = 420) -> None:
+    """A grid of tiles under a one-line legend, as PNG."""
     tiles = [draw_tile(entry, tile_px) for entry in drawn]
     while len(tiles) % columns:
         tiles.append(np.zeros_like(tiles[0]))
@@ -277,9 +303,10 @@ def pick_for_picture(drawn: list[Drawn], count: int) -> list[Drawn]:
 
 
 def print_table(console: Console, results: dict[str, dict[str, dict]]) -> None:
+    """One row per dataset and method."""
     table = Table(title="Apple candidates on real orchard photographs")
     for heading in ("dataset", "method", "P", "R", "F1", "centre px", "radius px", "ms/img"):
-        table.add_column(heading, justify="right" if len(heading) < 10 else "left")
+        table.add_column(heading, justify="left" if heading in ("dataset", "method") else "right")
     for dataset, methods in results.items():
         for method, m in methods.items():
             table.add_row(
@@ -288,8 +315,8 @@ def print_table(console: Console, results: dict[str, dict[str, dict]]) -> None:
                 f"{m['precision']:.3f}",
                 f"{m['recall']:.3f}",
                 f"{m['f1']:.3f}",
-                f"{m['mean_centre_error_px']:.2f}",
-                f"{m['mean_radius_error_px']:.2f}",
+                _px(m["mean_centre_error_px"]),
+                _px(m["mean_radius_error_px"]),
                 f"{m['median_ms_per_image']:.1f}",
             )
     console.print(table)
@@ -304,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--servo-repeats", type=int, default=3, help="runs per 640x480 frame")
     args = parser.parse_args(argv)
     cv2.setNumThreads(args.threads)
-    console = Console()
+    console = Console(width=110)
     present = [name for name in DATASETS if (args.data / name / "circles.csv").is_file()]
     if not present:
         raise SystemExit(f"no dataset folder with circles.csv under {args.data}")
@@ -329,12 +356,7 @@ def main(argv: list[str] | None = None) -> int:
         "detector_config": "DetectorConfig.for_image(width, height)",
         "example_config_1024px": asdict(DetectorConfig.for_image(1024, 1024)),
         "opencv_threads": args.threads,
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "python": platform.python_version(),
-            "opencv": cv2.__version__,
-        },
+        "machine": machine_info(),
         "results": results,
         "servo_frame_640x480": servo,
     }

@@ -4,21 +4,22 @@ The paper (section "The Visual Feature Tracker") searches each acquired image fo
 apples F_i(x_i, y_i, r_i) with a Hough transform whose parameters are varied from coarse to fine,
 so that no parameter has to be tuned per image. This module implements that search:
 
-1. A colour channel in which apples stand out: the CIE Lab chroma projected on a warm hue axis
-   (red through yellow), see `fruit_channel`. Leaves (green), sky (blue) and grey bark, posts and
-   specular highlights (no chroma) all map low; red, yellow and bicolour apples map high, and
-   shadows keep the hue, so they lower the contrast but do not invert it.
-2. Radius bands: the radius range is split into bands of at most `band_ratio`; each band is
-   searched on a copy downscaled so that its smallest radius becomes `hough_radius_px` (coarse
-   scale, cheap), with cv2.HoughCircles run at accumulator thresholds that demand a decreasing
-   fraction of the circle's boundary (coarse to fine).
-3. Duplicates across passes and bands are merged (non-maximum suppression by centre distance and
-   radius ratio); how many passes found a circle is kept as evidence.
-4. Each survivor is refined and scored at full resolution: the boundary is located on rays cast
-   from the centre (the strongest inside-to-outside drop of the channel), a circle is fitted to
-   those edge points by RANSAC (occluders and holes produce outliers), and the score combines the
-   fraction of the boundary that supports the fit, the colour contrast across it and the pass
-   evidence. Candidates whose boundary support or contrast is too low to be an apple are dropped.
+1. Colour: every pixel gets a soft apple-colour membership (`fruit_probability`) from its CIE
+   Lab chroma projected on a warm hue axis between red and yellow. Green leaves and blue sky
+   project below zero, grey bark, posts and specular highlights near zero, red, yellow and
+   bicolour skin above; shadows darken but keep the hue.
+2. Coarse to fine Hough: the radius range is split into bands of at most `band_ratio`; each band
+   is searched on a copy of the membership map downscaled so that its smallest radius becomes
+   `hough_radius_px` (the speed knob), with cv2.HoughCircles passes whose accumulator threshold
+   demands a decreasing fraction of a full circle's outline.
+3. Duplicates across passes and bands are merged (centre distance and radius ratio); how many
+   passes found a circle is kept as evidence.
+4. Each merged circle whose inside is more fruit-coloured than its outside is refined on a
+   pyramid level of the membership map by an integro-differential search (the circle across
+   which the ray-averaged membership falls most, robust to partial occlusion), then measured:
+   the fraction of rays crossing an outline at its radius (boundary support), the fill and the
+   contrast between inner and outer rings. Circles with too little support or contrast are
+   dropped, the rest scored in [0, 1] and de-duplicated (non-maximum suppression).
 
 Bad input: anything that is not a non-empty H x W x 3 uint8 array raises ValueError (a programming
 error in the caller). A well-formed image without usable content (all black, saturated, uniform,
@@ -28,6 +29,7 @@ or smaller than the smallest apple) is a legitimate frame without apples and giv
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -65,7 +67,11 @@ class DetectorConfig:
     """Parameters of the adaptive Hough search; none of them is meant to be tuned per image.
 
     The radius range comes from the camera and the working distances (`for_camera`) or, for an
-    arbitrary photograph, from the image size (`for_image`).
+    arbitrary photograph, from the image size (`for_image`). Speed knobs: `hough_radius_px`
+    (the downscale of the coarse passes) and the finest of `boundary_fractions` (the loosest
+    pass finds most circles and costs most, in the Hough transform and in the refinement). The
+    defaults take about 25 ms per 640 x 480 frame on one core (benchmarks/detector_real.py);
+    hough_radius_px=10 with boundary_fractions=(0.6, 0.45, 0.3) is about 20 % faster.
     """
 
     min_radius_px: float
@@ -81,11 +87,11 @@ class DetectorConfig:
     min_edge_drop: float = 0.25
     """Smallest fall of fruit membership across the boundary on one ray for it to count as an
     apple outline there."""
-    min_boundary_support: float = 0.3
-    """Smallest fraction of rays whose outline lies on the fitted circle."""
-    min_fill: float = 0.4
-    """Smallest fraction of the disc that must be fruit-coloured: the paper's tracker loses
-    apples more than half occluded."""
+    min_boundary_support: float = 0.5
+    """Smallest fraction of rays that cross an apple outline on the circle: the paper's tracker
+    loses apples with more than half of the boundary occluded."""
+    min_contrast: float = 0.3
+    """Smallest median fall of membership from inside to outside the circle."""
     max_candidates: int = 64
     """Upper bound on Hough circles kept per pass (bounds the run time on cluttered images)."""
 
@@ -200,16 +206,19 @@ class _Cluster:
     passes: set[tuple[int, int]]
 
 
-def radius_bands(min_radius_px: float, max_radius_px: float, band_ratio: float) -> list[tuple]:
+def radius_bands(
+    min_radius_px: float, max_radius_px: float, band_ratio: float
+) -> list[tuple[float, float]]:
     """Split [min, max] (px) geometrically into bands whose max/min ratio is at most band_ratio."""
     n_bands = max(1, math.ceil(math.log(max_radius_px / min_radius_px) / math.log(band_ratio)))
     ratio = (max_radius_px / min_radius_px) ** (1.0 / n_bands)
     return [(min_radius_px * ratio**i, min_radius_px * ratio ** (i + 1)) for i in range(n_bands)]
 
 
-CANNY_HIGH = 150.0
-"""Canny high threshold on the 8-bit membership map (255 = fruit): a fall of membership of
-about 0.25 spread over the few pixels of a blurred outline."""
+CANNY_HIGH = 220.0
+"""Canny high threshold (Sobel L1 magnitude) on the 8-bit membership map (255 = fruit): an
+outline blurred over about three pixels gives some 2.7 times its step, so this keeps outlines
+where membership falls by about 0.3, the smallest contrast an apple is accepted with."""
 
 
 def _hough_band(
@@ -218,7 +227,7 @@ def _hough_band(
     """All passes of one radius band on a copy downscaled to the band's coarse scale.
 
     A 3 x 3 opening removes the thin colour fringes JPEG and lens aberration leave along
-    high-contrast leaf and wire edges; apples at this scale are at least 24 px across.
+    high-contrast leaf and wire edges; apples at this scale are 2 hough_radius_px or more across.
     """
     scale = min(1.0, config.hough_radius_px / r_lo_px)
     height, width = membership.shape
@@ -249,40 +258,44 @@ def _hough_band(
     return found
 
 
-def _same_apple(x1, y1, r1, x2, y2, r2) -> bool:
-    """Two circles are one apple when the centres are within half the smaller radius and the
-    radii differ by less than the matching tolerance of a detection."""
-    small, large = min(r1, r2), max(r1, r2)
-    return math.hypot(x1 - x2, y1 - y2) < 0.5 * small and large < 1.4 * small
-
-
 def _cluster_passes(circles: list[_HoughCircle]) -> list[_Cluster]:
-    """Merge duplicate Hough circles; the strictest pass's circle represents its cluster."""
+    """Merge duplicate Hough circles, strictest pass first; a circle joins the first cluster
+    whose centre is within half the smaller radius and whose radius differs by less than a
+    factor 1.4 (the matching tolerance of a detection). The strictest circle represents it."""
+    ordered = sorted(circles, key=lambda c: c.pass_index)
+    xyr = np.array([(c.x_px, c.y_px, c.r_px) for c in ordered]).reshape(-1, 3)
+    small = np.minimum(xyr[:, None, 2], xyr[None, :, 2])
+    large = np.maximum(xyr[:, None, 2], xyr[None, :, 2])
+    distance = np.hypot(xyr[:, None, 0] - xyr[None, :, 0], xyr[:, None, 1] - xyr[None, :, 1])
+    same = (distance < 0.5 * small) & (large < 1.4 * small)
     clusters: list[_Cluster] = []
-    for c in sorted(circles, key=lambda c: c.pass_index):
-        for cluster in clusters:
-            if _same_apple(c.x_px, c.y_px, c.r_px, cluster.x_px, cluster.y_px, cluster.r_px):
-                cluster.passes.add((c.band, c.pass_index))
-                break
-        else:
+    representatives: list[int] = []
+    for i, c in enumerate(ordered):
+        joined = next((k for k, rep in enumerate(representatives) if same[i, rep]), None)
+        if joined is None:
+            representatives.append(i)
             clusters.append(_Cluster(c.x_px, c.y_px, c.r_px, {(c.band, c.pass_index)}))
+        else:
+            clusters[joined].passes.add((c.band, c.pass_index))
     return clusters
 
 
-N_RAYS = 64
-"""Rays cast from a candidate's centre: angular resolution of the outline evidence."""
+EVIDENCE_RAYS = 64
+"""Rays cast from a candidate's centre to measure its evidence (angular resolution 5.6 deg)."""
+
+SEARCH_RAYS = 32
+"""Rays per centre hypothesis in the circle search (the mean over rays needs fewer)."""
 
 REFINE_RADIUS_PX = 24.0
 """Refinement samples the pyramid level where the candidate radius is 24-48 px: enough pixels
 for sub-pixel circles, and the pyramid's smoothing matches the sampling step."""
 
-COARSE_SEARCH = (0.08, (0.55, 1.6), 0.025)
-"""First refinement stage: centre grid step, radius range and radius step (multiples of the
-Hough radius). The 5 x 5 grid covers the Hough centre error (about one coarse pixel, under
-0.1 r) and the radius range the width of a band."""
+PREFILTER_RADIUS_PX = 12.0
+"""The prefilter samples the coarser level where the Hough radius is 12-24 px."""
 
-FINE_SEARCH = (0.025, (0.85, 1.15), 0.01)
-"""Second stage around the first stage's best circle (multiples of its radius)."""
+PREFILTER_MIN_CONTRAST = 0.05
+"""A Hough circle is refined only if its inside is at least slightly more fruit-coloured than
+its outside: a loose bound (the circle is not yet refined) that skips most circles on leaves."""
 
 EDGE_HALF_WIDTH_PX = 1.5
 """Half the span (px at the sampled level) over which the fall across the outline is taken:
@@ -290,23 +303,51 @@ the blur of a sharp outline after the pyramid's smoothing."""
 
 INNER_RING = (0.55, 0.9)
 OUTER_RING = (1.1, 1.45)
+"""Radial extents (multiples of r) of the wide rings whose membership gives fill and contrast."""
+
 NEAR_INNER, NEAR_OUTER = (0.85, 0.95), (1.05, 1.15)
-"""Radial extents (multiples of r) of the rings compared across the outline: the wide rings
-measure fill and contrast, the narrow ones whether a ray crosses an outline at r."""
+"""Radial extents (multiples of r) of the narrow rings whose membership fall tells whether a ray
+crosses an outline at r."""
+
+EVIDENCE_RADII = np.linspace(0.5, 1.5, 41)
+"""Ray samples (multiples of r) for the evidence."""
+
+MIN_SEARCH_RADIUS_PX = 3.0
+"""Radii (level px) below which a circle cannot be told from blur; the search clamps to it."""
+
+REMAP_MAX_ROWS = 16384
+"""cv2.remap takes maps of fewer than 32767 rows: longer ray batches are split."""
 
 
 @dataclass(frozen=True)
-class _Fit:
-    """A refined circle (full-resolution px) with the evidence that it outlines an apple."""
+class _Search:
+    """One stage of the circle search; all lengths are multiples of the current radius."""
 
-    x_px: float
-    y_px: float
-    r_px: float
-    support: float
+    grid_step: float
+    """Step of the 3 x 3 grid of centre hypotheses."""
+    radius_range: tuple[float, float]
+    radius_step: float
+    iterations: int
+    """Grid searches in a row, each centred on the previous best (a hill climb)."""
+
+
+COARSE_SEARCH = _Search(0.1, (0.55, 1.6), 0.04, 1)
+"""The grid covers the Hough centre error (about one coarse pixel, under 0.1 r); the radius
+range covers the width of a band and the Hough radius error."""
+
+FINE_SEARCH = _Search(0.025, (0.85, 1.15), 0.01, 2)
+"""Two climbs of 0.025 r, then parabolic interpolation: sub-pixel centres and radii."""
+
+
+@dataclass(frozen=True)
+class _Evidence:
+    """Evidence that circles outline apples (arrays, one value per circle)."""
+
+    support: np.ndarray
     """Fraction of rays that cross a fruit-to-background outline at r."""
-    fill: float
+    fill: np.ndarray
     """Mean membership of the inner ring."""
-    contrast: float
+    contrast: np.ndarray
     """Median over rays of inner minus outer ring membership."""
 
 
@@ -320,107 +361,157 @@ def _pyramid(membership: np.ndarray, levels: int) -> list[np.ndarray]:
     return pyramid
 
 
-def _level_for(r_px: float, n_levels: int) -> int:
-    return min(n_levels - 1, max(0, math.floor(math.log2(max(r_px, 1.0) / REFINE_RADIUS_PX))))
+def _octave(r_px: np.ndarray, level_radius_px: float) -> np.ndarray:
+    """Octave of each radius relative to level_radius_px (negative below it)."""
+    return np.floor(np.log2(np.maximum(r_px, 1.0) / level_radius_px)).astype(int)
 
 
-def _ray_angles() -> np.ndarray:
-    return np.linspace(0.0, 2.0 * np.pi, N_RAYS, endpoint=False)
-
-
-def _sample_rays(level_image: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Membership along N_RAYS rays from each centre (C x 2, level px) at the radii (T, level
-    px): an array C x N_RAYS x T."""
-    angles = _ray_angles()
-    dx = np.cos(angles)[:, None] * radii[None, :]
-    dy = np.sin(angles)[:, None] * radii[None, :]
-    map_x = (centres[:, 0, None, None] + dx[None]).astype(np.float32)
-    map_y = (centres[:, 1, None, None] + dy[None]).astype(np.float32)
-    n, t = len(centres) * N_RAYS, len(radii)
-    samples = cv2.remap(
-        level_image,
-        map_x.reshape(n, t),
-        map_y.reshape(n, t),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
+def _sample_rays(
+    level_image: np.ndarray, circles: np.ndarray, radii_rel: np.ndarray, n_rays: int
+) -> np.ndarray:
+    """Membership along n_rays rays from each circle's centre (circles C x 3: x, y, r in level
+    px) at the given multiples of its radius: an array C x n_rays x T."""
+    angles = np.linspace(0.0, 2.0 * np.pi, n_rays, endpoint=False)
+    unit_x = (np.cos(angles)[:, None] * radii_rel[None, :]).astype(np.float32)
+    unit_y = (np.sin(angles)[:, None] * radii_rel[None, :]).astype(np.float32)
+    x, y, r = (circles[:, i, None, None].astype(np.float32) for i in range(3))
+    n, t = len(circles) * n_rays, len(radii_rel)
+    map_x, map_y = (x + r * unit_x).reshape(n, t), (y + r * unit_y).reshape(n, t)
+    samples = np.concatenate(
+        [
+            cv2.remap(
+                level_image,
+                map_x[start : start + REMAP_MAX_ROWS],
+                map_y[start : start + REMAP_MAX_ROWS],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
+            for start in range(0, n, REMAP_MAX_ROWS)
+        ]
     )
-    return samples.reshape(len(centres), N_RAYS, t)
+    return samples.reshape(len(circles), n_rays, t)
 
 
-def _parabolic_peak(values: np.ndarray, index: int) -> float:
-    """Sub-sample offset in [-0.5, 0.5] of the maximum at `index` of a 1-D array."""
-    if index <= 0 or index >= len(values) - 1:
-        return 0.0
-    left, mid, right = values[index - 1], values[index], values[index + 1]
+def _parabolic_offset(left: np.ndarray, mid: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Sub-sample position in [-0.5, 0.5] of the maxima `mid` between their neighbours."""
     curvature = left - 2.0 * mid + right
-    return float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5)) if curvature < 0 else 0.0
+    concave = curvature < 0
+    offset = np.where(concave, 0.5 * (left - right) / np.where(concave, curvature, -1.0), 0.0)
+    return np.clip(offset, -0.5, 0.5)
 
 
-def _best_circle(
-    level_image: np.ndarray, x: float, y: float, r: float, search: tuple
-) -> tuple[float, float, float, float]:
-    """Integro-differential circle search (as Daugman's for irises) on a grid of centres around
-    (x, y): the circle where the ray-averaged membership falls the most. Occluded rays add a
-    constant and do not move the maximum. Returns x, y, r (level px) and the fall."""
-    grid_step, (t_lo, t_hi), t_step = search
-    offsets = np.arange(-2, 3) * grid_step * r
-    gx, gy = np.meshgrid(x + offsets, y + offsets)
-    centres = np.column_stack([gx.ravel(), gy.ravel()])
-    radii = np.arange(t_lo, t_hi + t_step / 2, t_step) * r
-    mean_profiles = _sample_rays(level_image, centres, radii).mean(axis=1)
-    half = max(1, round(EDGE_HALF_WIDTH_PX / (t_step * r)))
-    falls = mean_profiles[:, : -2 * half] - mean_profiles[:, 2 * half :]
-    best_radius = falls.argmax(axis=1)
-    peak = falls[np.arange(len(falls)), best_radius]
-    best = int(peak.argmax())
-    row, col = divmod(best, 5)
-    grid = peak.reshape(5, 5)
-    sub_x = _parabolic_peak(grid[row], col)
-    sub_y = _parabolic_peak(grid[:, col], row)
-    sub_r = _parabolic_peak(falls[best], int(best_radius[best]))
-    return (
-        float(gx.ravel()[best] + sub_x * grid_step * r),
-        float(gy.ravel()[best] + sub_y * grid_step * r),
-        float(radii[0] + (best_radius[best] + half + sub_r) * t_step * r),
-        float(peak[best]),
+def _peak_with_offset(values: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """Sub-sample offsets of the maxima at `index` along the last axis of 2-D `values`."""
+    rows = np.arange(len(values))
+    inner = np.clip(index, 1, values.shape[1] - 2)
+    offset = _parabolic_offset(
+        values[rows, inner - 1], values[rows, inner], values[rows, inner + 1]
     )
+    return np.where(inner == index, offset, 0.0)
 
 
-def _ring_mean(profiles: np.ndarray, radii_rel: np.ndarray, ring: tuple) -> np.ndarray:
-    inside = (radii_rel >= ring[0]) & (radii_rel <= ring[1])
+def _search_circles(
+    level_image: np.ndarray, circles: np.ndarray, search: _Search
+) -> tuple[np.ndarray, np.ndarray]:
+    """Integro-differential circle search (as Daugman's for irises): around each circle
+    (C x 3, level px of similar size), the circle where the ray-averaged membership falls the
+    most. Occluded rays add a constant and do not move the maximum. Returns the circles and
+    their falls."""
+    n = len(circles)
+    r = np.maximum(circles[:, 2], MIN_SEARCH_RADIUS_PX)
+    smallest = float(r.min())
+    reach = 3.0 * EDGE_HALF_WIDTH_PX / smallest
+    step = max(search.radius_step, 0.25 / smallest)
+    lo = max(0.25, min(search.radius_range[0], 1.0 - reach))
+    hi = max(search.radius_range[1], 1.0 + reach)
+    radii_rel = np.arange(lo, hi + step / 2, step)
+    offsets = np.arange(-1, 2) * search.grid_step
+    off_x, off_y = (grid.ravel() for grid in np.meshgrid(offsets, offsets))
+    hypotheses = np.stack(
+        [
+            circles[:, None, 0] + off_x[None] * r[:, None],
+            circles[:, None, 1] + off_y[None] * r[:, None],
+            np.repeat(r[:, None], len(off_x), axis=1),
+        ],
+        axis=2,
+    ).reshape(-1, 3)
+    profiles = _sample_rays(level_image, hypotheses, radii_rel, SEARCH_RAYS).mean(axis=1)
+    half = max(1, round(EDGE_HALF_WIDTH_PX / (step * smallest)))
+    falls = profiles[:, : -2 * half] - profiles[:, 2 * half :]
+    best_t = falls.argmax(axis=1)
+    peak = falls[np.arange(len(falls)), best_t]
+    t_rel = radii_rel[0] + (best_t + half + _peak_with_offset(falls, best_t)) * step
+    grid = peak.reshape(n, 3, 3)
+    best = grid.reshape(n, 9).argmax(axis=1)
+    row, col = np.divmod(best, 3)
+    sub_x = _peak_with_offset(grid[np.arange(n), row, :], col)
+    sub_y = _peak_with_offset(grid[np.arange(n), :, col], row)
+    chosen = np.arange(n) * 9 + best
+    refined = np.column_stack(
+        [
+            hypotheses[chosen, 0] + sub_x * search.grid_step * r,
+            hypotheses[chosen, 1] + sub_y * search.grid_step * r,
+            t_rel[chosen] * r,
+        ]
+    )
+    return refined, peak[chosen]
+
+
+def _ring_mean(profiles: np.ndarray, ring: tuple[float, float]) -> np.ndarray:
+    """Mean of ray profiles sampled at EVIDENCE_RADII over a ring (multiples of r)."""
+    inside = (ring[0] <= EVIDENCE_RADII) & (ring[1] >= EVIDENCE_RADII)
     return profiles[..., inside].mean(axis=-1)
 
 
-def _evidence(
-    level_image: np.ndarray, x: float, y: float, r: float, min_edge_drop: float
-) -> tuple[float, float, float]:
-    """Support, fill and contrast of the circle (level px), see `_Fit`."""
-    radii_rel = np.linspace(0.5, 1.5, 41)
-    profiles = _sample_rays(level_image, np.array([[x, y]]), radii_rel * r)[0]
-    falls = _ring_mean(profiles, radii_rel, NEAR_INNER) - _ring_mean(
-        profiles, radii_rel, NEAR_OUTER
+def _evidence(level_image: np.ndarray, circles: np.ndarray, min_edge_drop: float) -> _Evidence:
+    """Support, fill and contrast of circles (C x 3, level px), see `_Evidence`."""
+    profiles = _sample_rays(level_image, circles, EVIDENCE_RADII, EVIDENCE_RAYS)
+    falls = _ring_mean(profiles, NEAR_INNER) - _ring_mean(profiles, NEAR_OUTER)
+    inner, outer = _ring_mean(profiles, INNER_RING), _ring_mean(profiles, OUTER_RING)
+    return _Evidence(
+        support=(falls >= min_edge_drop).mean(axis=1),
+        fill=inner.mean(axis=1),
+        contrast=np.median(inner - outer, axis=1),
     )
-    inner = _ring_mean(profiles, radii_rel, INNER_RING)
-    outer = _ring_mean(profiles, radii_rel, OUTER_RING)
-    support = float((falls >= min_edge_drop).mean())
-    return support, float(inner.mean()), float(np.median(inner - outer))
 
 
-def _boundary_fit(
-    pyramid: list[np.ndarray], x: float, y: float, r: float, config: DetectorConfig
-) -> _Fit | None:
-    """Refine a Hough circle (full-resolution px) in two stages on a suitable pyramid level,
-    then measure its evidence. None when the refined circle has no outline at all."""
-    level = _level_for(r, len(pyramid))
-    scale = 2.0**level
-    image = pyramid[level]
-    xl, yl, rl = x / scale, y / scale, r / scale
-    xl, yl, rl, _ = _best_circle(image, xl, yl, rl, COARSE_SEARCH)
-    xl, yl, rl, fall = _best_circle(image, xl, yl, rl, FINE_SEARCH)
-    if fall <= 0 or rl <= 0:
-        return None
-    support, fill, contrast = _evidence(image, xl, yl, rl, config.min_edge_drop)
-    return _Fit(xl * scale, yl * scale, rl * scale, support, fill, contrast)
+def _by_octave(
+    circles: np.ndarray, n_levels: int, level_radius_px: float
+) -> Iterator[tuple[np.ndarray, int, float]]:
+    """Yield (indices, level, scale) for groups of circles (full-resolution px) of the same
+    octave; each group is handled on the level where its radii are near level_radius_px."""
+    octaves = _octave(circles[:, 2], level_radius_px)
+    for octave in np.unique(octaves):
+        level = int(min(n_levels - 1, max(0, octave)))
+        yield np.flatnonzero(octaves == octave), level, 2.0**level
+
+
+def _prefilter(pyramid: list[np.ndarray], circles: np.ndarray, min_edge_drop: float) -> np.ndarray:
+    """Mask of the raw Hough circles (full-resolution px) worth refining."""
+    keep = np.zeros(len(circles), dtype=bool)
+    for index, level, scale in _by_octave(circles, len(pyramid), PREFILTER_RADIUS_PX):
+        evidence = _evidence(pyramid[level], circles[index] / scale, min_edge_drop)
+        keep[index] = evidence.contrast >= PREFILTER_MIN_CONTRAST
+    return keep
+
+
+def _refine(
+    pyramid: list[np.ndarray], circles: np.ndarray, min_edge_drop: float
+) -> tuple[np.ndarray, _Evidence]:
+    """Refined circles (full-resolution px) and their evidence, coarse then fine search."""
+    refined = np.empty_like(circles)
+    support, fill, contrast = (np.zeros(len(circles)) for _ in range(3))
+    for index, level, scale in _by_octave(circles, len(pyramid), REFINE_RADIUS_PX):
+        image = pyramid[level]
+        found = circles[index] / scale
+        for search in (COARSE_SEARCH, FINE_SEARCH):
+            for _ in range(search.iterations):
+                found, falls = _search_circles(image, found, search)
+        evidence = _evidence(image, found, min_edge_drop)
+        refined[index] = found * scale
+        support[index] = np.where(falls > 0, evidence.support, 0.0)
+        fill[index], contrast[index] = evidence.fill, evidence.contrast
+    return refined, _Evidence(support, fill, contrast)
 
 
 def _validate_image(image_bgr: np.ndarray) -> None:
@@ -435,11 +526,15 @@ def _validate_image(image_bgr: np.ndarray) -> None:
         raise ValueError(f"image is empty, shape {image_bgr.shape}")
 
 
-def _score(fit: _Fit, pass_evidence: float) -> float:
-    """Score in [0, 1]: the visible outline fraction, the fruit-coloured fill and the contrast
-    across the outline, and how many coarse-to-fine passes found the circle."""
-    return float(
-        0.4 * fit.support + 0.25 * fit.fill + 0.2 * max(fit.contrast, 0.0) + 0.15 * pass_evidence
+def _scores(evidence: _Evidence, pass_evidence: np.ndarray) -> np.ndarray:
+    """Scores in [0, 1], a weighted mean of four numbers in [0, 1]: the visible outline fraction
+    (the paper's occlusion limit, so the largest weight), the fruit-coloured fill, the contrast
+    across the outline and the fraction of coarse-to-fine passes that found the circle."""
+    return (
+        0.4 * evidence.support
+        + 0.25 * np.clip(evidence.fill, 0.0, 1.0)
+        + 0.2 * np.clip(evidence.contrast, 0.0, 1.0)
+        + 0.15 * pass_evidence
     )
 
 
@@ -464,22 +559,36 @@ hidden behind it: keep only the better-scored of such a pair."""
 
 
 def _suppress_overlaps(candidates: list[Candidate]) -> list[Candidate]:
+    """Greedy non-maximum suppression, best score first; the result is sorted by score."""
     kept: list[Candidate] = []
-    for c in sorted(candidates, key=lambda c: -c.score):
+    for c in sorted(candidates, key=lambda c: (-c.score, c.x_px, c.y_px, c.r_px)):
         if all(_overlap_of_smaller(c, k) < MAX_OVERLAP for k in kept):
             kept.append(c)
     return kept
 
 
-def _accepted(fit: _Fit | None, config: DetectorConfig, max_radius_px: float) -> bool:
-    if fit is None or fit.support < config.min_boundary_support or fit.fill < config.min_fill:
-        return False
-    return config.min_radius_px * 0.8 <= fit.r_px <= max_radius_px * 1.25
+RADIUS_SLACK = 1.25
+"""Refined radii may leave the configured range by this factor (the range is a prior, and an
+apple at its edge refines to either side)."""
+
+
+def _accepted(
+    circles: np.ndarray, evidence: _Evidence, config: DetectorConfig, max_radius_px: float
+) -> np.ndarray:
+    """Mask of refined circles that look like apples."""
+    r = circles[:, 2]
+    return (
+        (evidence.support >= config.min_boundary_support)
+        & (evidence.contrast >= config.min_contrast)
+        & (r >= config.min_radius_px / RADIUS_SLACK)
+        & (r <= max_radius_px * RADIUS_SLACK)
+    )
 
 
 def _hough_clusters(
     membership: np.ndarray, config: DetectorConfig, max_radius_px: float
 ) -> list[_Cluster]:
+    """The coarse-to-fine Hough passes of every radius band, merged."""
     bands = radius_bands(config.min_radius_px, max_radius_px, config.band_ratio)
     circles = [
         circle
@@ -502,13 +611,25 @@ def detect_candidates(image_bgr: np.ndarray, config: DetectorConfig) -> list[Can
     if max_radius < config.min_radius_px:
         return []
     membership = fruit_probability(image_bgr)
-    pyramid = _pyramid(membership, _level_for(max_radius * COARSE_SEARCH[1][1], 32) + 1)
-    candidates = []
-    for cluster in _hough_clusters(membership, config, max_radius):
-        fit = _boundary_fit(pyramid, cluster.x_px, cluster.y_px, cluster.r_px, config)
-        if _accepted(fit, config, max_radius):
-            evidence = min(1.0, len(cluster.passes) / len(config.boundary_fractions))
-            candidates.append(Candidate(fit.x_px, fit.y_px, fit.r_px, _score(fit, evidence)))
+    clusters = _hough_clusters(membership, config, max_radius)
+    if not clusters:
+        return []
+    circles = np.array([(c.x_px, c.y_px, c.r_px) for c in clusters], dtype=np.float64)
+    passes = np.array([len(c.passes) for c in clusters], dtype=np.float64)
+    deepest_level = int(_octave(np.array([max_radius]), PREFILTER_RADIUS_PX)[0]) + 1
+    pyramid = _pyramid(membership, deepest_level)
+    worth = _prefilter(pyramid, circles, config.min_edge_drop)
+    circles, passes = circles[worth], passes[worth]
+    if not len(circles):
+        return []
+    refined, evidence = _refine(pyramid, circles, config.min_edge_drop)
+    pass_evidence = np.minimum(1.0, passes / len(config.boundary_fractions))
+    scores = _scores(evidence, pass_evidence)
+    accepted = _accepted(refined, evidence, config, max_radius)
+    candidates = [
+        Candidate(float(x), float(y), float(r), float(score))
+        for (x, y, r), score in zip(refined[accepted], scores[accepted], strict=True)
+    ]
     return _suppress_overlaps(candidates)
 
 
