@@ -1,0 +1,98 @@
+"""Decision-matrix arithmetic against values worked out by hand."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from server.engine.decision import (
+    DecisionConfig,
+    DecisionMatrix,
+    Expectation,
+    confidence_score,
+    rank_weights,
+)
+
+
+@dataclass(frozen=True)
+class Circle:
+    x_px: float
+    y_px: float
+    r_px: float
+
+
+def test_rank_weights_give_the_best_the_largest_share() -> None:
+    assert rank_weights(1) == pytest.approx([1.0])
+    assert rank_weights(3) == pytest.approx([3 / 6, 2 / 6, 1 / 6])
+    assert rank_weights(4) == pytest.approx([0.4, 0.3, 0.2, 0.1])
+
+
+def test_confidence_score_by_hand() -> None:
+    expectation = Expectation(320.0, 240.0, 40.0)
+    candidate = Circle(352.0, 216.0, 50.0)
+    # |32 / 320| + |-24 / 240| + |10 / 40| with the principal point (320, 240)
+    assert confidence_score(candidate, expectation, (320.0, 240.0)) == pytest.approx(
+        0.1 + 0.1 + 0.25
+    )
+
+
+def test_prior_kernel_is_a_gaussian_of_the_expected_radius() -> None:
+    matrix = DecisionMatrix(640, 480, DecisionConfig(downsample=1, prior_amplitude=0.25))
+    matrix.reset(Expectation(100.0, 200.0, 20.0))
+    assert matrix.values[200, 100] == pytest.approx(0.25)
+    assert matrix.values[200, 120] == pytest.approx(0.25 * np.exp(-0.5))
+    assert matrix.values[230, 100] == pytest.approx(0.25 * np.exp(-(30.0**2) / 800.0))
+    assert matrix.values[200, 200] == 0.0  # beyond 3 sigma
+
+
+def test_kernels_add_with_rank_weights() -> None:
+    matrix = DecisionMatrix(640, 480, DecisionConfig(downsample=1, prior_amplitude=0.25))
+    matrix.reset(Expectation(320.0, 240.0, 40.0))
+    near = Circle(320.0, 240.0, 40.0)
+    far = Circle(500.0, 100.0, 30.0)
+    assert matrix.update([far, near]) is None
+    # near ranks first (c_s = 0): weight 2/3 on top of the prior; far gets 1/3
+    assert matrix.values[240, 320] == pytest.approx(0.25 + 2 / 3, abs=1e-9)
+    assert matrix.values[100, 500] == pytest.approx(1 / 3, abs=1e-9)
+
+
+@pytest.mark.parametrize("n_candidates", [1, 2, 3, 4, 5, 8, 20])
+def test_selection_takes_two_to_five_cycles(n_candidates: int) -> None:
+    """A consistently detected apple is selected in 2-5 cycles, wherever it is and however many
+    distractors there are (the paper's requirement for T)."""
+    for target_x in (320.0, 120.0):
+        matrix = DecisionMatrix(640, 480)
+        matrix.reset(Expectation(320.0, 240.0, 40.0))
+        target = Circle(target_x, 240.0, 40.0)
+        distractors = [
+            Circle(60.0 + 70 * k, 60.0 + 25 * (k % 3), 35.0) for k in range(n_candidates - 1)
+        ]
+        cycles = None
+        for cycle in range(1, 8):
+            selection = matrix.update([*distractors, target])
+            if selection is not None:
+                cycles = cycle
+                assert selection.candidate == target
+                break
+        assert cycles is not None and 2 <= cycles <= 5
+
+
+def test_no_selection_when_the_peak_apple_is_missing_this_cycle() -> None:
+    matrix = DecisionMatrix(640, 480)
+    matrix.reset(Expectation(320.0, 240.0, 40.0))
+    target, other = Circle(320.0, 240.0, 40.0), Circle(500.0, 300.0, 40.0)
+    matrix.reinforce(target.x_px, target.y_px, target.r_px, decay=1.0)
+    matrix.reinforce(target.x_px, target.y_px, target.r_px, decay=1.0)
+    # D peaks at the target (2.25 > T) but this frame only saw the other apple (1.0)
+    assert matrix.update([other]) is None
+    assert matrix.update([target, other]).candidate == target
+
+
+def test_reinforce_fades_old_evidence() -> None:
+    matrix = DecisionMatrix(640, 480, DecisionConfig(downsample=1))
+    matrix.reset(Expectation(320.0, 240.0, 40.0))
+    matrix.reinforce(100.0, 100.0, 20.0, decay=0.5)
+    assert matrix.values[240, 320] == pytest.approx(0.125)
+    assert matrix.values[100, 100] == pytest.approx(1.0, abs=1e-6)

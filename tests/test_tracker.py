@@ -1,0 +1,155 @@
+"""The feature tracker on synthetic frames whose apples are known exactly."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from server.engine.camera import CameraIntrinsics
+from server.engine.detector import Candidate, DetectorConfig
+from server.engine.ellipse_fit import RansacConfig, ransac_ellipse
+from server.engine.features import Ellipse
+from server.engine.tracker import AppleTracker, TrackerConfig, TrackerState
+
+INTRINSICS = CameraIntrinsics()
+RED_BGR = (30, 40, 200)
+
+
+def leafy_background(seed: int) -> np.ndarray:
+    """A 640 x 480 frame of green foliage noise."""
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(0.0, 1.0, (60, 80)).astype(np.float32)
+    texture = cv2.resize(noise, (640, 480), interpolation=cv2.INTER_CUBIC)
+    image = np.empty((480, 640, 3), np.float32)
+    image[..., 0] = 40 + 10 * texture
+    image[..., 1] = 110 + 25 * texture
+    image[..., 2] = 50 + 10 * texture
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def draw_apple(image: np.ndarray, x: float, y: float, r: float) -> None:
+    """A red disc with sub-pixel precision (shift 4)."""
+    cv2.circle(image, (round(x * 16), round(y * 16)), round(r * 16), RED_BGR, -1, cv2.LINE_AA, 4)
+
+
+def make_tracker(**overrides) -> AppleTracker:
+    config = TrackerConfig(**overrides)
+    return AppleTracker(INTRINSICS, DetectorConfig(15.0, 120.0), 40.0, config)
+
+
+def test_ransac_rejects_a_notch_and_a_leaf_edge() -> None:
+    truth = Ellipse(300.4, 220.7, 60.0, 52.0, 0.4)
+    rng = np.random.default_rng(3)
+    outline = truth.boundary(400)
+    keep = outline[80:]  # 20 % of the outline hidden...
+    notch_t = np.linspace(0, 1, 60)[:, None]
+    notch = outline[80] + notch_t * (truth.xc - outline[80][0], truth.yc - outline[80][1]) * 0.4
+    leaf_edge = np.column_stack([np.linspace(230, 380, 120), np.full(120, 165.0)])
+    points = np.concatenate([keep, notch, leaf_edge]) + rng.normal(0, 0.25, (320 + 60 + 120, 2))
+    fit = ransac_ellipse(points, rng, RansacConfig())
+    assert fit is not None
+    assert np.hypot(fit.ellipse.xc - truth.xc, fit.ellipse.yc - truth.yc) < 0.3
+    assert fit.ellipse.semi_major == pytest.approx(truth.semi_major, abs=0.3)
+    assert fit.ellipse.semi_minor == pytest.approx(truth.semi_minor, abs=0.3)
+    assert fit.inlier_ratio == pytest.approx(320 / 500, abs=0.03)
+
+
+def test_ellipse_moments_match_pixel_moments() -> None:
+    """Ellipse.moments against cv2.moments of the rasterised ellipse (an independent method)."""
+    truth = Ellipse(320.0, 240.0, 120.0, 70.0, 0.6)
+    mask = np.zeros((480, 640), np.uint8)
+    cv2.ellipse(mask, (320, 240), (120, 70), np.degrees(0.6), 0, 360, 255, -1)
+    m = cv2.moments(mask, binaryImage=True)
+    n20, n11, n02 = m["mu20"] / m["m00"], m["mu11"] / m["m00"], m["mu02"] / m["m00"]
+    assert truth.moments() == pytest.approx([n20, n11, n02], rel=0.02)
+
+
+def test_tracks_an_apple_with_sub_pixel_centre_error() -> None:
+    tracker = make_tracker()
+    base = leafy_background(1)
+    errors, cycles_at_selection = [], None
+    for k in range(12):
+        image = base.copy()
+        x, y = 330.3 + 2.0 * k, 250.6 - 1.0 * k
+        draw_apple(image, x, y, 42.0)
+        result = tracker.process(image, k / 30.0)
+        if result.tracked:
+            cycles_at_selection = cycles_at_selection or result.cycles
+            errors.append(np.hypot(result.ellipse_px.xc - x, result.ellipse_px.yc - y))
+            n20, n11, n02 = result.features_px[2:]
+            assert n20 == pytest.approx(42.0**2 / 4, rel=0.06)
+            assert n02 == pytest.approx(42.0**2 / 4, rel=0.06)
+            assert abs(n11) < 0.02 * n20
+    assert tracker.state is TrackerState.TRACKING
+    assert 2 <= cycles_at_selection <= 5
+    assert np.median(errors) < 1.0
+
+
+def test_roi_grows_then_the_tracker_searches_again() -> None:
+    tracker = make_tracker()
+    base = leafy_background(2)
+    with_apple = base.copy()
+    draw_apple(with_apple, 320.0, 240.0, 40.0)
+    for k in range(6):
+        tracker.process(with_apple, k / 30.0)
+    assert tracker.state is TrackerState.TRACKING
+    radii = []
+    k = 6
+    while tracker.state is not TrackerState.SEARCHING and k < 40:
+        result = tracker.process(base, k / 30.0)
+        if result.state is TrackerState.LOST:
+            radii.append(result.roi.radius_px)
+        k += 1
+    assert tracker.state is TrackerState.SEARCHING
+    assert "ROI covers the image" in tracker.reason
+    assert radii[0] == pytest.approx(1.6 * 40.0, rel=0.05)
+    assert np.allclose(np.diff(np.log(radii)), np.log(1.5))
+    assert radii[-1] * 1.5 >= np.hypot(640, 480)
+
+
+def test_identity_kept_with_two_touching_apples() -> None:
+    tracker = make_tracker()
+    base = leafy_background(3)
+    tracker.select_candidate(Candidate(280.0, 240.0, 40.0, 1.0))
+    for k in range(20):
+        image = base.copy()
+        shift = 3.0 * k
+        draw_apple(image, 280.0 + shift, 240.0, 40.0)
+        draw_apple(image, 360.0 + shift, 240.0, 40.0)  # touches the target
+        result = tracker.process(image, k / 30.0)
+        assert result.tracked, result.reason
+        assert abs(result.ellipse_px.xc - (280.0 + shift)) < 2.0
+
+
+def test_five_dof_option_reports_a_circle() -> None:
+    tracker = make_tracker(five_dof=True)
+    tracker.select_candidate(Candidate(320.0, 240.0, 40.0, 1.0))
+    image = leafy_background(4)
+    cv2.ellipse(image, (320, 240), (48, 36), 30.0, 0, 360, RED_BGR, -1, cv2.LINE_AA)
+    result = tracker.process(image, 0.0)
+    n20, n11, n02 = result.features_px[2:]
+    assert n11 == 0.0 and n20 == n02 == pytest.approx(48 * 36 / 4, rel=0.05)
+
+
+@pytest.mark.parametrize(
+    ("frame", "reason"),
+    [
+        (np.zeros((480, 640, 3), np.uint8), "black"),
+        (np.full((480, 640, 3), 255, np.uint8), "saturated"),
+        (np.zeros((240, 320, 3), np.uint8), "shape"),
+        (np.zeros((480, 640, 3), np.float32), "dtype"),
+        (None, "not an image"),
+    ],
+)
+def test_bad_frames_give_lost_with_a_reason(frame, reason: str) -> None:
+    tracker = make_tracker()
+    tracker.select_candidate(Candidate(320.0, 240.0, 40.0, 1.0))
+    result = tracker.process(frame, 0.0)
+    assert result.state is TrackerState.LOST and reason in result.reason
+    assert not result.tracked
+
+
+def test_nan_intrinsics_are_refused() -> None:
+    with pytest.raises(ValueError, match="finite"):
+        CameraIntrinsics(fx_px=float("nan"))
