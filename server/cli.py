@@ -132,6 +132,73 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_detect(args: argparse.Namespace) -> int:
+    """Candidates of the adaptive Hough detector in photographs, in pixels."""
+    import cv2
+
+    from server.engine.detector import DetectorConfig, detect_candidates
+
+    results: dict[str, list[list[float]]] = {}
+    failures = 0
+    for path in args.images:
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            print(f"orchard-servo detect: cannot read {path} as an image", file=sys.stderr)
+            failures += 1
+            continue
+        config = DetectorConfig.for_image(image.shape[1], image.shape[0])
+        results[path.name] = [
+            [round(c.x_px, 2), round(c.y_px, 2), round(c.r_px, 2), round(c.score, 3)]
+            for c in detect_candidates(image, config)
+        ]
+    if args.json:
+        print(json.dumps(results))
+    else:
+        for name, candidates in results.items():
+            print(f"{name}: {len(candidates)} candidates")
+            for x, y, r, score in candidates:
+                print(f"  ({x:7.1f}, {y:7.1f}) r {r:5.1f} px  score {score:.2f}")
+    return 1 if failures else 0
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    """Detector and tracker alone along a scripted approach, scored against ground truth."""
+    from server.track_run import ApproachScript, run_tracking
+
+    overrides = [*args.set, *([f"seed={args.seed}"] if args.seed is not None else [])]
+    from server.scenario import load_world
+
+    world = load_world(args.scenario, _kinematics(), overrides)
+    script = ApproachScript(approach_s=args.approach_s, hold_s=args.hold_s)
+    run = _with_progress(
+        f"tracking {world.scenario.name}",
+        lambda progress: run_tracking(world, _kinematics(), script, progress=progress),
+        quiet=args.json,
+    )
+    if args.json:
+        print(json.dumps(run.summary, indent=2))
+    else:
+        for key, value in run.summary.items():
+            print(f"{key:28s} {value}")
+    return 0
+
+
+def _with_progress(description: str, work, quiet: bool):
+    """Run ``work(progress)`` with a rich progress bar on stderr (none when quiet)."""
+    if quiet:
+        return work(None)
+    from rich.console import Console
+    from rich.progress import Progress
+
+    with Progress(console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task(description, total=None)
+
+        def advance(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        return work(advance)
+
+
 def _add_scenario_args(parser: argparse.ArgumentParser, default: str | None = None) -> None:
     parser.add_argument("--scenario", default=default, required=default is None, help=SCENARIO_HELP)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=SET_HELP)
@@ -166,6 +233,19 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: forever)")
     sim.add_argument("--keep-every", type=int, default=30, help="keep one frame in N on disk")
     sim.set_defaults(handler=_cmd_sim)
+
+    detect = sub.add_parser("detect", help="apple candidates in photographs (adaptive Hough)")
+    detect.add_argument("images", nargs="+", type=Path, metavar="IMAGE", help="image files")
+    detect.add_argument("--json", action="store_true", help='print {"file": [[cx, cy, r, score]]}')
+    detect.set_defaults(handler=_cmd_detect)
+
+    track = sub.add_parser("track", help="run the tracker along a scripted approach")
+    _add_scenario_args(track)
+    track.add_argument("--seed", type=int, help="override the scenario's master seed")
+    track.add_argument("--approach-s", type=float, default=4.0, help="approach duration (s)")
+    track.add_argument("--hold-s", type=float, default=1.0, help="hold at the end (s)")
+    track.add_argument("--json", action="store_true", help="print the summary as JSON")
+    track.set_defaults(handler=_cmd_track)
 
     bench = sub.add_parser("bench", help="run a benchmark")
     bench_sub = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")

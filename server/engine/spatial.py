@@ -103,3 +103,26 @@ def exp_twist(twist: np.ndarray, dt_s: float) -> np.ndarray:
         K = skew(w / theta)
         V = np.eye(3) + (1 - np.cos(theta)) / theta * K + (theta - np.sin(theta)) / theta * (K @ K)
     return make_transform(R, V @ v)
+
+
+def rotation_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, rad) of a rotation matrix; inverse of Rodrigues' formula."""
+    angle = rotation_angle_rad(R)
+    if angle < 1e-9:
+        return np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    if np.pi - angle < 1e-6:
+        axis = np.sqrt(np.clip((np.diag(R) + 1.0) / 2.0, 0.0, None))
+        signs = np.sign(np.array([1.0, R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]]))
+        axis = axis * np.where(signs == 0, 1.0, signs)
+        return axis / np.linalg.norm(axis) * angle
+    vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return vee * angle / (2.0 * np.sin(angle))
+
+
+def interpolate_pose(T_a: np.ndarray, T_b: np.ndarray, s: float) -> np.ndarray:
+    """The pose a fraction s in [0, 1] of the way from T_a to T_b: translation linearly, rotation
+    along the geodesic (slerp)."""
+    R_ab = T_a[:3, :3].T @ T_b[:3, :3]
+    log = rotation_log(R_ab)
+    R = T_a[:3, :3] @ rotation_from_axis_angle(log, s * np.linalg.norm(log))
+    return make_transform(R, (1.0 - s) * T_a[:3, 3] + s * T_b[:3, 3])
