@@ -2,12 +2,13 @@
 
 The target is 60 frames/s at 640x480 on one core for 10 apples and 50 leaves, so OpenCV is pinned
 to one thread while timing. The world moves a little every frame (apples and leaves are displaced
-and turned by a few mm and mrad) so that nothing can be cached between frames.
+by up to 3 mm and turned by up to 30 mrad) so that nothing can be cached between frames.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import platform
 import sys
 import time
@@ -18,7 +19,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 
-from server.engine.camera import XTION_640x480, CameraIntrinsics
+from server.engine.camera import CameraIntrinsics, XTION_640x480
 from server.engine.spatial import look_at_rotation, make_transform, rotation_from_axis_angle
 from server.hardware.orchard.render import OrchardRenderer
 from server.hardware.orchard.scene import (
@@ -75,11 +76,17 @@ def run_render_benchmark(
         "width": intrinsics.width_px,
         "height": intrinsics.height_px,
         "threads": 1,
-        **machine_info(),
+        "machine": machine_info(),
     }
 
 
-def _timed_frames(renderer, sensor, states, T_base_cam, progress: bool) -> list[float]:
+def _timed_frames(
+    renderer: OrchardRenderer,
+    sensor: SensorModel,
+    states: list[WorldState],
+    T_base_cam: np.ndarray,
+    progress: bool,
+) -> list[float]:
     """Per-frame wall time (s) of render + sensor; progress goes to stderr, outside the timing."""
     durations_s = []
     console = Console(stderr=True)
@@ -108,6 +115,7 @@ def machine_info() -> dict:
 
 
 def _cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (Linux), else what the platform reports."""
     cpuinfo = Path("/proc/cpuinfo")
     if cpuinfo.exists():
         for line in cpuinfo.read_text().splitlines():
@@ -117,13 +125,13 @@ def _cpu_model() -> str:
 
 
 def _cpu_count() -> int:
-    import os
-
+    """CPUs this process may run on."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def jittered_state(scene: SceneSpec, frame: int) -> WorldState:
-    """The rest state displaced by a few mm and turned by a few mrad, different every frame."""
+    """The rest state with every apple and leaf displaced by up to JITTER_M (m) and turned by up
+    to JITTER_RAD (rad), differently every frame."""
     rng = np.random.default_rng([scene.seed, frame])
     rest = rest_state(scene, t_s=frame * FRAME_PERIOD_S)
 
@@ -152,8 +160,8 @@ def bench_camera_pose() -> np.ndarray:
 def build_benchmark_scene(seed: int = 0, n_apples: int = 10, n_leaves: int = 50) -> SceneSpec:
     """A hand-made tree in front of :func:`bench_camera_pose`: apples 0.2-1 m from the camera.
 
-    Apples hang on twigs off three boughs that cross the view; leaves sprout from the twigs
-    and boughs. Deterministic for a seed.
+    Apples hang on twigs off three boughs that cross the view; two leaves in three sprout from
+    the fruit twigs, the rest from the boughs. Deterministic for a seed.
     """
     rng = np.random.default_rng(seed)
     boughs = _boughs()
@@ -182,7 +190,8 @@ def build_benchmark_scene(seed: int = 0, n_apples: int = 10, n_leaves: int = 50)
         )
         twigs.append(BranchSpec(start_m=apple.pivot_m, end_m=twig_end, radius_m=0.004))
     branches = (*boughs, *twigs)
-    leaves = [_leaf_on(branches[j % len(branches)], j, rng) for j in range(n_leaves)]
+    hosts = [twigs[j % len(twigs)] if j % 3 else boughs[j % len(boughs)] for j in range(n_leaves)]
+    leaves = [_leaf_on(host, j, rng) for j, host in enumerate(hosts)]
     return SceneSpec(apples=tuple(apples), leaves=tuple(leaves), branches=branches, seed=seed)
 
 
@@ -207,7 +216,7 @@ def _leaf_on(branch: BranchSpec, index: int, rng: np.random.Generator) -> LeafSp
     normal = np.array([0.0, 0.0, 1.0]) + rng.normal(scale=0.6, size=3)
     normal -= (normal @ axis) * axis
     normal /= np.linalg.norm(normal)
-    length = float(rng.uniform(0.06, 0.09))
+    length = float(rng.uniform(0.07, 0.1))
     return LeafSpec(
         leaf_id=index,
         pivot_m=pivot,

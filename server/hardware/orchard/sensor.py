@@ -15,25 +15,26 @@ import numpy as np
 from server.hardware.orchard.scene import CameraNoiseSpec
 
 DN_PER_UNIT_RADIANCE = 255.0
-NOISE_BANK_SIZE = 4
-NOISE_BANK_MARGIN_PX = 32
+NOISE_MARGIN_PX = 64
 DARKEST_MEASURABLE_MEAN_DN = 0.5
 
 
 class SensorModel:
-    """Stateful sensor: the gain adapts from frame to frame, noise comes from a seeded bank.
+    """Stateful sensor: the gain adapts from frame to frame, noise comes from a seeded field.
 
     Drawing fresh Gaussian noise for 640x480x3 values every frame is the costliest part of a naive
-    sensor, so a few noise images slightly larger than the frame are drawn once; each frame takes
-    one of them at a random offset, chosen by the sensor's own seeded RNG (never OpenCV's global
-    one), which makes the output a pure function of the seed and the (radiance, t) sequence.
+    sensor, so one noise image a margin larger than the frame is drawn once; each frame adds a
+    window of it at a random offset and with a random sign (65 x 65 x 2 variants; two windows at
+    different offsets are independent pixel by pixel). Offsets and signs come from the sensor's
+    own seeded RNG (never OpenCV's global one), so the output is a pure function of the seed and
+    the (radiance, t) sequence.
     """
 
     def __init__(self, noise: CameraNoiseSpec, shape: tuple[int, int], seed: int) -> None:
         self.noise = noise
         self.height_px, self.width_px = shape
         self._rng = np.random.default_rng(seed)
-        self._noise_bank = self._draw_noise_bank() if noise.read_noise_dn > 0.0 else None
+        self._noise_field = self._draw_noise_field() if noise.read_noise_dn > 0.0 else None
         self._gain = 1.0
         self._last_t_s: float | None = None
 
@@ -55,32 +56,28 @@ class SensorModel:
             )
         radiance = np.asarray(radiance, dtype=np.float32)
         scale = DN_PER_UNIT_RADIANCE * self._gain
-        if self._noise_bank is None:
+        if self._noise_field is None:
             image = cv2.convertScaleAbs(radiance, alpha=scale)
         else:
-            image = cv2.addWeighted(radiance, scale, self._noise_view(), 1.0, 0.0, dtype=cv2.CV_8U)
+            window, sign = self._noise_window()
+            image = cv2.addWeighted(radiance, scale, window, sign, 0.0, dtype=cv2.CV_8U)
         if self.noise.auto_gain:
             self._update_gain(image, t_s)
         self._last_t_s = t_s
         return image
 
-    def _draw_noise_bank(self) -> np.ndarray:
-        """NOISE_BANK_SIZE images of Gaussian noise (DN), a margin larger than the frame."""
-        shape = (
-            NOISE_BANK_SIZE,
-            self.height_px + NOISE_BANK_MARGIN_PX,
-            self.width_px + NOISE_BANK_MARGIN_PX,
-            3,
-        )
-        bank = self._rng.standard_normal(shape, dtype=np.float32)
-        bank *= np.float32(self.noise.read_noise_dn)
-        return bank
+    def _draw_noise_field(self) -> np.ndarray:
+        """Gaussian noise (DN) of std read_noise_dn, NOISE_MARGIN_PX larger than the frame."""
+        shape = (self.height_px + NOISE_MARGIN_PX, self.width_px + NOISE_MARGIN_PX, 3)
+        field = self._rng.standard_normal(shape, dtype=np.float32)
+        field *= np.float32(self.noise.read_noise_dn)
+        return field
 
-    def _noise_view(self) -> np.ndarray:
-        """A frame-sized window (a view, no copy) of a randomly chosen bank image."""
-        index = int(self._rng.integers(NOISE_BANK_SIZE))
-        dy, dx = (int(v) for v in self._rng.integers(NOISE_BANK_MARGIN_PX + 1, size=2))
-        return self._noise_bank[index, dy : dy + self.height_px, dx : dx + self.width_px]
+    def _noise_window(self) -> tuple[np.ndarray, float]:
+        """A frame-sized window of the noise field (a view, no copy) and the sign to add it with."""
+        dy, dx = (int(v) for v in self._rng.integers(NOISE_MARGIN_PX + 1, size=2))
+        sign = 1.0 if self._rng.integers(2) else -1.0
+        return self._noise_field[dy : dy + self.height_px, dx : dx + self.width_px], sign
 
     def _update_gain(self, image: np.ndarray, t_s: float) -> None:
         """First-order lag of log(gain) towards the gain that would hit the target mean level.

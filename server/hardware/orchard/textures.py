@@ -2,9 +2,11 @@
 
 Apple skins are equirectangular albedo maps over the apple's own polar angle (from the stem) and
 azimuth; the far background is a picture of the next tree row and the sky (or of a lab wall)
-painted in metres on a vertical plane. Everything is float32 BGR in the renderer's linear units:
-albedo in [0, 1] for surfaces, radiance for the background (1 ~ white in full sun). Only seeded
-numpy generators are used, so the same seeds always give bit-identical textures.
+painted in metres on a vertical plane, with a cloud deck (or ceiling) and the ground (or floor)
+on horizontal planes for views past its edges. Everything is float32 BGR in the renderer's
+linear units: albedo in [0, 1] for surfaces, radiance for the background (1 ~ white in full
+sun). Only seeded numpy generators are used, so the same seeds always give bit-identical
+textures.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ CALYX_SEPALS = 5
 
 Colour = tuple[float, float, float]
 
+# BGR albedo of skins, rot and leaves (linear, 0..1).
+
 DARK_RED: Colour = (0.035, 0.025, 0.22)
 BRIGHT_RED: Colour = (0.05, 0.05, 0.55)
 RED_GROUND: Colour = (0.10, 0.40, 0.45)
@@ -40,7 +44,7 @@ ROT_BROWN: Colour = (0.025, 0.045, 0.075)
 ROT_BLACK: Colour = (0.012, 0.014, 0.018)
 HOLE_BLACK: Colour = (0.006, 0.006, 0.008)
 
-LEAF_UNDERSIDE: Colour = (0.30, 0.42, 0.36)
+LEAF_UNDERSIDE: Colour = (0.22, 0.34, 0.28)
 LEAF_VEIN: Colour = (0.30, 0.62, 0.50)
 
 
@@ -51,10 +55,14 @@ def smoothstep(edge0: float, edge1: float, x: np.ndarray) -> np.ndarray:
 
 
 def mix(a: np.ndarray | Colour, b: np.ndarray | Colour, weight: np.ndarray) -> np.ndarray:
-    """Per-texel blend (1 - w) a + w b of two colours or colour images; weight is (H, W)."""
+    """Per-texel blend (1 - w) a + w b of two colours or colour images; weight is (H, W).
+
+    The weight is expanded to three channels with OpenCV first: numpy's broadcasting of an
+    (H, W, 1) array over channels is several times slower on pictures of a million texels.
+    """
     a, b = np.asarray(a, dtype=np.float32), np.asarray(b, dtype=np.float32)
-    w = weight[..., None]
-    return (a + (b - a) * w).astype(np.float32)
+    weight = np.ascontiguousarray(weight, dtype=np.float32)
+    return a + (b - a) * cv2.merge([weight, weight, weight])
 
 
 def value_noise(
@@ -97,82 +105,89 @@ def fractal_noise(
 
 
 def skin_polar_grid() -> tuple[np.ndarray, np.ndarray]:
-    """Polar angle theta (from the stem) and azimuth phi (rad) of every skin texel centre."""
-    theta = (np.arange(SKIN_ROWS, dtype=np.float32) + 0.5) * np.float32(np.pi / SKIN_ROWS)
-    phi = (np.arange(SKIN_COLUMNS, dtype=np.float32) + 0.5) * np.float32(2 * np.pi / SKIN_COLUMNS)
+    """Polar angle theta (from the stem) and azimuth phi (rad) of every skin texel centre:
+    texel (i, j) sits at theta = i pi / SKIN_ROWS, phi = j 2 pi / SKIN_COLUMNS, so a lookup
+    needs no half-texel shift."""
+    theta = np.arange(SKIN_ROWS + 1, dtype=np.float32) * np.float32(np.pi / SKIN_ROWS)
+    phi = np.arange(SKIN_COLUMNS, dtype=np.float32) * np.float32(2 * np.pi / SKIN_COLUMNS)
     return np.meshgrid(theta, phi, indexing="ij")
 
 
 def apple_skin_texture(apple: AppleSpec) -> np.ndarray:
-    """The apple's skin: (SKIN_ROWS + 2, SKIN_COLUMNS, 4) float32, BGR albedo and gloss.
+    """The apple's skin: (SKIN_ROWS + 1, SKIN_COLUMNS, 4) float32, BGR albedo and gloss.
 
-    Rows run over the polar angle from the stem (row 1) to the calyx (row SKIN_ROWS), columns
-    over the azimuth in [0, 2 pi); the first and last rows repeat their neighbours so that a
-    bilinear lookup at the poles needs no clamping. Gloss (0..1) scales the specular highlight:
-    lenticels, russet, rot and holes are matt. Seeded from the apple's texture_seed and id.
+    Rows run over the polar angle from the stem (row 0) to the calyx (row SKIN_ROWS), columns
+    over the azimuth in [0, 2 pi) (see :func:`skin_polar_grid`). Gloss (0..1) scales the
+    specular highlight: lenticels, russet, rot and holes are matt. Seeded from the apple's
+    texture_seed and id.
     """
     rng = np.random.default_rng([apple.texture_seed, apple.apple_id, 1])
     theta, phi = skin_polar_grid()
     shape = theta.shape
     mottling = fractal_noise(shape, (3, 6), 4, rng, wrap_x=True)
-    streaks = fractal_noise(shape, (2, 90), 2, rng, wrap_x=True)
-    facing_sun = np.cos(phi - np.float32(rng.uniform(0.0, 2.0 * np.pi))) * np.sqrt(np.sin(theta))
+    streaks = fractal_noise(shape, (3, 110), 3, rng, wrap_x=True)
+    streakiness = value_noise(shape, (3, 7), rng, wrap_x=True)
+    azimuth_of_blush = np.float32(rng.uniform(0.0, 2.0 * np.pi))
+    blush_side = np.cos(phi - azimuth_of_blush) * np.sqrt(np.maximum(np.sin(theta), 0.0))
     painters = {"red": _red_skin, "yellow": _yellow_skin, "bicolour": _bicolour_skin}
-    albedo = painters[apple.variety](mottling, streaks, facing_sun)
+    albedo = painters[apple.variety](mottling, (streaks - 0.5) * streakiness, blush_side)
     gloss = np.clip(0.85 + 0.4 * (mottling - 0.5), 0.0, 1.0).astype(np.float32)
     lenticels = _lenticel_mask(shape, theta, rng)
-    albedo = mix(albedo, LENTICEL, 0.8 * lenticels)
+    albedo = mix(albedo, LENTICEL, 0.6 * lenticels)
     gloss *= 1.0 - 0.5 * lenticels
     albedo, gloss = _stem_cavity(albedo, gloss, theta, rng)
     albedo, gloss = _calyx(albedo, gloss, theta, phi, rng)
     if apple.disease is not None:
         albedo, gloss = _disease(albedo, gloss, theta, phi, apple.disease, rng)
-    skin = np.dstack([albedo, gloss]).astype(np.float32)
-    return np.concatenate([skin[:1], skin, skin[-1:]], axis=0)
+    return np.dstack([albedo, gloss]).astype(np.float32)
 
 
-def _red_skin(mottling: np.ndarray, streaks: np.ndarray, facing: np.ndarray) -> np.ndarray:
-    """A red variety: dark-to-bright red with faint streaks, a little yellow-green ground."""
-    red_share = smoothstep(-1.0, -0.35, facing + 1.2 * (mottling - 0.5))
-    brightness = np.clip(
-        0.45 + 1.1 * (streaks - 0.5) + 0.6 * (mottling - 0.5) + 0.25 * facing, 0, 1
-    )
+def _red_skin(mottling: np.ndarray, streaks: np.ndarray, blush_side: np.ndarray) -> np.ndarray:
+    """A red variety: dark-to-bright red with faint streaks, a little yellow-green ground.
+
+    For all varieties, ``mottling`` is a smooth field in [0, 1], ``streaks`` a signed field
+    around 0 varying fast in azimuth and slowly towards the poles, and ``blush_side`` (-1..1)
+    peaks on the side that faced the sun on the tree.
+    """
+    red_share = smoothstep(-1.0, -0.35, blush_side + 1.2 * (mottling - 0.5))
+    brightness = np.clip(0.45 + 1.2 * streaks + 0.6 * (mottling - 0.5) + 0.25 * blush_side, 0, 1)
     red = mix(DARK_RED, BRIGHT_RED, brightness.astype(np.float32))
-    return mix(np.broadcast_to(np.float32(RED_GROUND), red.shape), red, red_share)
+    return mix(RED_GROUND, red, red_share)
 
 
-def _yellow_skin(mottling: np.ndarray, streaks: np.ndarray, facing: np.ndarray) -> np.ndarray:
+def _yellow_skin(mottling: np.ndarray, streaks: np.ndarray, blush_side: np.ndarray) -> np.ndarray:
     """A yellow variety: golden to greenish, with a faint orange blush on the sunny side."""
-    base = mix(GOLD, GREEN_GOLD, np.clip(mottling + 0.3 * (streaks - 0.5), 0, 1))
-    blush = 0.35 * smoothstep(0.3, 1.0, facing + 0.6 * (mottling - 0.5))
+    base = mix(GOLD, GREEN_GOLD, np.clip(mottling + 0.3 * streaks, 0, 1))
+    blush = 0.35 * smoothstep(0.3, 1.0, blush_side + 0.6 * (mottling - 0.5))
     return mix(base, ORANGE_BLUSH, blush)
 
 
-def _bicolour_skin(mottling: np.ndarray, streaks: np.ndarray, facing: np.ndarray) -> np.ndarray:
+def _bicolour_skin(mottling: np.ndarray, streaks: np.ndarray, blush_side: np.ndarray) -> np.ndarray:
     """A bicolour variety: yellow ground, a streaky red blush covering one side."""
-    side = facing + 0.9 * (mottling - 0.5)
+    side = blush_side + 0.9 * (mottling - 0.5)
     blush = smoothstep(-0.45, 0.45, side)
-    striped = smoothstep(0.42, 0.62, streaks) * smoothstep(-0.9, -0.1, side)
-    coverage = np.clip(blush * (0.55 + 0.45 * streaks) + 0.6 * striped, 0.0, 1.0)
-    red = mix(BLUSH_LIGHT, BLUSH_DARK, np.clip(1.4 * (streaks - 0.3), 0.0, 1.0))
-    ground = np.broadcast_to(np.float32(BICOLOUR_GROUND), red.shape)
-    return mix(ground, red, coverage.astype(np.float32))
+    striped = smoothstep(0.0, 0.12, streaks) * smoothstep(-0.9, -0.1, side)
+    coverage = np.clip(blush * (0.8 + 0.8 * streaks) + 0.5 * striped, 0.0, 1.0)
+    red = mix(BLUSH_LIGHT, BLUSH_DARK, np.clip(0.45 + 1.6 * streaks, 0.0, 1.0))
+    return mix(BICOLOUR_GROUND, red, coverage)
 
 
-def _lenticel_mask(shape: tuple[int, int], theta: np.ndarray, rng: np.random.Generator):
+def _lenticel_mask(
+    shape: tuple[int, int], theta: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
     """Coverage (0..1) of lenticels: small pale dots spread uniformly over the sphere.
 
     A dot of fixed size on the sphere is wider in azimuth texels by 1/sin(theta); dots too close
     to the poles (hidden by the cavities anyway) are left out.
     """
     mask = np.zeros(shape, dtype=np.float32)
-    count = 450
+    count = 320
     cos_theta = rng.uniform(-0.93, 0.93, count)
     azimuth = rng.uniform(0.0, 2.0 * np.pi, count)
     size_texels = rng.uniform(0.6, 1.4, count)
-    strength = rng.uniform(0.4, 1.0, count)
-    rows = np.arccos(cos_theta) / np.pi * SKIN_ROWS - 0.5
-    columns = azimuth / (2.0 * np.pi) * SKIN_COLUMNS - 0.5
+    strength = rng.uniform(0.25, 0.7, count)
+    rows = np.arccos(cos_theta) / np.pi * SKIN_ROWS
+    columns = azimuth / (2.0 * np.pi) * SKIN_COLUMNS
     stretch = 1.0 / np.sqrt(1.0 - cos_theta**2)
     for row, column, size, stretch_x, value in zip(
         rows, columns, size_texels, stretch, strength, strict=True
@@ -184,7 +199,9 @@ def _lenticel_mask(shape: tuple[int, int], theta: np.ndarray, rng: np.random.Gen
     return cv2.GaussianBlur(mask, (3, 3), 0.6)
 
 
-def _stem_cavity(albedo, gloss, theta, rng):
+def _stem_cavity(
+    albedo: np.ndarray, gloss: np.ndarray, theta: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Darken the stem cavity (ambient occlusion) and paint radiating russet in it."""
     radial = fractal_noise(theta.shape, (2, 40), 2, rng, wrap_x=True)
     occlusion = 0.3 + 0.7 * smoothstep(0.0, STEM_CAVITY_RAD, theta)
@@ -193,7 +210,13 @@ def _stem_cavity(albedo, gloss, theta, rng):
     return albedo, gloss * (1.0 - 0.8 * russet)
 
 
-def _calyx(albedo, gloss, theta, phi, rng):
+def _calyx(
+    albedo: np.ndarray,
+    gloss: np.ndarray,
+    theta: np.ndarray,
+    phi: np.ndarray,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
     """The calyx at the opposite pole: a shallow dark cavity with a small star of dry sepals."""
     from_calyx = np.float32(np.pi) - theta
     occlusion = 0.4 + 0.6 * smoothstep(0.0, CALYX_CAVITY_RAD, from_calyx)
@@ -205,7 +228,14 @@ def _calyx(albedo, gloss, theta, phi, rng):
     return albedo, gloss * (1.0 - sepals)
 
 
-def _disease(albedo, gloss, theta, phi, disease: DiseaseSpec, rng):
+def _disease(
+    albedo: np.ndarray,
+    gloss: np.ndarray,
+    theta: np.ndarray,
+    phi: np.ndarray,
+    disease: DiseaseSpec,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
     """Dark rot patches with ragged edges and holes (very dark pits with a brown rim)."""
     directions = np.stack(
         [np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1
@@ -255,11 +285,11 @@ def leaf_palette(leaf: LeafSpec, index: int, scene_seed: int) -> LeafPalette:
     leaves sharing a texture_seed still differ.
     """
     rng = np.random.default_rng([scene_seed, index, leaf.texture_seed, 2])
-    brightness = rng.uniform(0.75, 1.25)
-    yellowness = rng.uniform(-1.0, 1.0)
+    brightness = rng.uniform(0.85, 1.15)
+    yellowness = rng.uniform(-0.7, 0.7)
     hue = np.array([1.0 - 0.12 * yellowness, 1.0, 1.0 + 0.3 * yellowness])
     upper = np.clip(np.asarray(leaf.colour_bgr) * brightness * hue, 0.0, 1.0)
-    lower = 0.55 * upper + 0.45 * np.asarray(LEAF_UNDERSIDE)
+    lower = 0.65 * upper + 0.35 * np.asarray(LEAF_UNDERSIDE)
     vein = 0.5 * upper + 0.5 * np.asarray(LEAF_VEIN)
     return LeafPalette(upper, lower, vein)
 
@@ -273,8 +303,7 @@ class BackdropLayout:
 
     Texel (row 0, column 0) is at lateral offset -half_width_m and height top_m; texels are
     square, ``texel_m`` wide. ``ground_m`` is the ground (or lab floor) line, ``treeline_m`` the
-    mean height of the tree crowns; the eye (a typical camera) sits ``eye_distance_m`` in front of
-    the plane at height ``eye_height_m``, which sets the sky's gradient by elevation angle.
+    mean height of the tree crowns.
     """
 
     texel_m: float
@@ -283,8 +312,6 @@ class BackdropLayout:
     bottom_m: float
     ground_m: float
     treeline_m: float
-    eye_height_m: float
-    eye_distance_m: float
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -325,19 +352,80 @@ def background_texture(spec: BackgroundSpec, layout: BackdropLayout) -> np.ndarr
     return _orchard_backdrop(layout, rng)
 
 
+@dataclass(frozen=True)
+class FlatLayout:
+    """A square picture on a horizontal plane (the sky's cloud deck, or the ground), centred
+    over the tree, ``height_m`` above (positive) or below (negative) the eye; texels are
+    ``texel_m`` wide and the picture reaches ``half_size_m`` from its centre (m)."""
+
+    texel_m: float
+    half_size_m: float
+    height_m: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, columns) of the picture."""
+        size = round(2.0 * self.half_size_m / self.texel_m)
+        return size, size
+
+    def distances_m(self) -> np.ndarray:
+        """Horizontal distance (m) of every texel centre from the picture's centre."""
+        offsets = -self.half_size_m + (np.arange(self.shape[0]) + 0.5) * self.texel_m
+        return np.hypot(offsets[:, None], offsets[None, :]).astype(np.float32)
+
+
+def overhead_texture(spec: BackgroundSpec, layout: FlatLayout) -> np.ndarray:
+    """What a camera looking steeply up sees: sky with clouds outdoors, the ceiling indoors.
+
+    The sky is pale near the horizon and blue above SKY_HAZE_ELEVATION_RAD, matching the
+    background plane's picture (pale just above the treeline, blue well above it) wherever the
+    two meet; clouds gather only above ~70 deg of elevation, beyond the top of that picture
+    (whose own clouds thin out towards its top), and the edge is uniform where the warp
+    repeats it.
+    """
+    rng = np.random.default_rng([spec.seed, 5])
+    if spec.indoor:
+        blotches = fractal_noise(layout.shape, (8, 8), 3, rng)
+        return _plain(CEILING, layout.shape) * (0.97 + 0.06 * blotches[..., None])
+    elevation = np.arctan2(np.float32(layout.height_m), layout.distances_m())
+    sky = _sky_colour(elevation / np.float32(SKY_HAZE_ELEVATION_RAD))
+    cloudiness = fractal_noise(layout.shape, (12, 12), 5, rng)
+    cover = smoothstep(0.5, 0.68, cloudiness) * smoothstep(1.2, 1.4, elevation)
+    clouds = mix(CLOUD_SHADE, CLOUD_WHITE, smoothstep(0.5, 0.8, cloudiness))
+    return mix(sky, clouds, cover)
+
+
+def _plain(colour: Colour, shape: tuple[int, int]) -> np.ndarray:
+    """A picture of one colour (rows, columns, 3) float32."""
+    return np.full((*shape, 3), colour, dtype=np.float32)
+
+
+def ground_texture(spec: BackgroundSpec, layout: FlatLayout) -> np.ndarray:
+    """What a camera looking steeply down sees: grass outdoors, the lab floor indoors."""
+    rng = np.random.default_rng([spec.seed, 6])
+    rows, columns = layout.shape
+    patches = fractal_noise(layout.shape, (rows // 25, columns // 25), 4, rng)
+    if spec.indoor:
+        return _plain(FLOOR, layout.shape) * (0.95 + 0.1 * patches[..., None])
+    return mix(GRASS, GRASS_DRY, smoothstep(0.35, 0.75, patches))
+
+
+# Background radiance (BGR): sky, clouds, the next row, ground; the lab's wall, floor, ceiling.
+SKY_HAZE_HEIGHT_M = 3.0
+SKY_HAZE_ELEVATION_RAD = 0.4
 SKY_HORIZON: Colour = (1.00, 0.95, 0.90)
 SKY_ZENITH: Colour = (0.95, 0.66, 0.42)
 CLOUD_WHITE: Colour = (1.15, 1.15, 1.13)
 CLOUD_SHADE: Colour = (0.80, 0.78, 0.76)
 FAR_FOLIAGE: Colour = (0.26, 0.40, 0.32)
-CANOPY_DARK: Colour = (0.035, 0.12, 0.06)
-CANOPY_LIT: Colour = (0.10, 0.36, 0.20)
+CANOPY_DARK: Colour = (0.03, 0.09, 0.05)
+CANOPY_LIT: Colour = (0.07, 0.25, 0.14)
 UNDER_CANOPY: Colour = (0.08, 0.16, 0.12)
 BARK: Colour = (0.09, 0.12, 0.15)
 POST_GREY: Colour = (0.30, 0.31, 0.31)
-WIRE_GREY: Colour = (0.45, 0.46, 0.46)
-GRASS: Colour = (0.07, 0.30, 0.17)
-GRASS_DRY: Colour = (0.12, 0.32, 0.34)
+WIRE_GREY: Colour = (0.26, 0.27, 0.27)
+GRASS: Colour = (0.05, 0.19, 0.11)
+GRASS_DRY: Colour = (0.08, 0.21, 0.21)
 WALL: Colour = (0.60, 0.56, 0.52)
 FLOOR: Colour = (0.28, 0.30, 0.32)
 SKIRTING: Colour = (0.16, 0.16, 0.17)
@@ -366,19 +454,37 @@ def _orchard_backdrop(layout: BackdropLayout, rng: np.random.Generator) -> np.nd
 
 
 def _sky(layout: BackdropLayout, heights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Sky brightening towards the horizon, by elevation seen from the eye, with clouds."""
-    elevation = np.arctan2(heights - layout.eye_height_m, layout.eye_distance_m)
-    zenith_share = np.clip(elevation / np.float32(np.pi / 2.4), 0.0, 1.0) ** 0.6
-    sky = mix(SKY_HORIZON, SKY_ZENITH, np.broadcast_to(zenith_share, layout.shape))
+    """Sky, pale in a haze band just above the treeline and blue above it, with clouds that
+    thin out towards the picture's top, where the overhead picture takes over.
+
+    The band follows height above the treeline rather than elevation from one eye: a flat
+    picture seen obliquely (along the row) would otherwise show the wrong shade of sky.
+    """
+    above_trees = heights - np.float32(layout.treeline_m)
+    zenith_share = np.clip(above_trees / np.float32(SKY_HAZE_HEIGHT_M), 0.0, 1.0)
+    sky = _sky_colour(np.broadcast_to(zenith_share, layout.shape))
     rows, columns = layout.shape
     cloudiness = fractal_noise(layout.shape, (max(rows // 60, 2), columns // 90), 5, rng)
-    cover = smoothstep(0.5, 0.68, cloudiness) * smoothstep(0.2, 1.0, elevation)
+    below_top = smoothstep(layout.top_m, layout.top_m - 4.0, heights)
+    clear_of_trees = smoothstep(0.5, 3.0, above_trees)
+    cover = smoothstep(0.5, 0.68, cloudiness) * clear_of_trees * below_top
     shading = smoothstep(0.5, 0.8, cloudiness)
     clouds = mix(CLOUD_SHADE, CLOUD_WHITE, shading)
     return mix(sky, clouds, cover)
 
 
-def _crown_line(layout, offsets, rng, spacing_m: tuple[float, float], height_m: float):
+def _sky_colour(zenith_share: np.ndarray) -> np.ndarray:
+    """Clear sky from the pale horizon (share 0) to full blue (share 1)."""
+    return mix(SKY_HORIZON, SKY_ZENITH, np.clip(zenith_share, 0.0, 1.0) ** 0.7)
+
+
+def _crown_line(
+    layout: BackdropLayout,
+    offsets: np.ndarray,
+    rng: np.random.Generator,
+    spacing_m: tuple[float, float],
+    height_m: float,
+) -> np.ndarray:
     """Top of a row of tree crowns (m) per column: round crowns of random size and spacing."""
     top = np.full(offsets.shape, layout.treeline_m - height_m, dtype=np.float32)
     position = -layout.half_width_m
@@ -407,14 +513,19 @@ def _draw_trunks(picture: np.ndarray, layout: BackdropLayout, rng: np.random.Gen
         position += rng.uniform(0.8, 1.3)
 
 
-def _draw_canopy(picture, layout, heights, crowns, rng: np.random.Generator) -> None:
+def _draw_canopy(
+    picture: np.ndarray,
+    layout: BackdropLayout,
+    heights: np.ndarray,
+    crowns: np.ndarray,
+    rng: np.random.Generator,
+) -> None:
     """The canopy: dark foliage masses of overlapping leaf clusters, lit from above.
 
     Cluster blobs are painted into a foliage layer, which is then cut out by the crown line and
     a ragged canopy bottom.
     """
-    foliage = np.empty_like(picture)
-    foliage[:] = CANOPY_DARK
+    foliage = _plain(CANOPY_DARK, picture.shape[:2])
     rows, columns = layout.shape
     top_row = layout.row_of(layout.treeline_m + 0.6)
     bottom_row = layout.row_of(layout.ground_m + 0.7)
@@ -438,7 +549,9 @@ def _draw_canopy(picture, layout, heights, crowns, rng: np.random.Generator) -> 
     picture[inside] = foliage[inside]
 
 
-def _draw_posts_and_wires(picture, layout: BackdropLayout, rng: np.random.Generator) -> None:
+def _draw_posts_and_wires(
+    picture: np.ndarray, layout: BackdropLayout, rng: np.random.Generator
+) -> None:
     """Trellis posts every ~6 m and two wires between them, in front of the canopy."""
     post_top = layout.row_of(layout.treeline_m + 0.1)
     ground_row = layout.row_of(layout.ground_m)
@@ -459,7 +572,9 @@ def _draw_posts_and_wires(picture, layout: BackdropLayout, rng: np.random.Genera
         cv2.line(picture, (0, row), (layout.shape[1] - 1, row), WIRE_GREY, 1)
 
 
-def _draw_grass(picture, layout: BackdropLayout, heights, rng: np.random.Generator) -> None:
+def _draw_grass(
+    picture: np.ndarray, layout: BackdropLayout, heights: np.ndarray, rng: np.random.Generator
+) -> None:
     """Grass with dry patches below the ground line."""
     ground = np.broadcast_to(heights < layout.ground_m, picture.shape[:2])
     rows, columns = layout.shape
@@ -475,8 +590,7 @@ def _lab_wall(layout: BackdropLayout, rng: np.random.Generator) -> np.ndarray:
     ceiling_m = layout.ground_m + 3.0
     brightening = 0.9 + 0.15 * smoothstep(layout.ground_m, ceiling_m, heights)
     blotches = fractal_noise(layout.shape, (rows // 40, columns // 40), 3, rng)
-    picture = np.empty((rows, columns, 3), dtype=np.float32)
-    picture[:] = WALL
+    picture = _plain(WALL, (rows, columns))
     picture *= (brightening * (0.97 + 0.06 * blotches))[..., None]
     floor = np.broadcast_to(heights < layout.ground_m, (rows, columns))
     picture[floor] = (np.float32(FLOOR) * (0.95 + 0.1 * blotches[..., None]))[floor]
