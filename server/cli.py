@@ -82,6 +82,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         progress=not args.json,
     )
     result["scenario"] = world.scenario.name
+    result["camera_fps"] = world.scenario.camera.fps
+    result["realtime_factor"] = result["fps"] / world.scenario.camera.fps
     text = json.dumps(result, indent=2)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -92,7 +94,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(
             f"render {result['width']}x{result['height']}, {result['n_apples']} apples, "
             f"{result['n_leaves']} leaves: {result['fps']:.1f} frames/s, "
-            f"p50 {result['ms_per_frame_p50']:.2f} ms, p99 {result['ms_per_frame_p99']:.2f} ms"
+            f"p50 {result['ms_per_frame_p50']:.2f} ms, p99 {result['ms_per_frame_p99']:.2f} ms, "
+            f"{result['realtime_factor']:.1f}x the camera's {result['camera_fps']:.0f} frames/s"
         )
     return 0
 

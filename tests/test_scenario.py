@@ -138,3 +138,23 @@ def test_same_scenario_builds_the_same_world(kinematics) -> None:
     assert len(first.scene.apples) == 10 and len(first.scene.leaves) == 50
     for a, b in zip(first.scene.leaves, second.scene.leaves, strict=True):
         assert np.array_equal(a.center_m, b.center_m) and np.array_equal(a.normal, b.normal)
+
+
+def test_same_scenario_and_seed_give_the_same_frames_bit_for_bit(kinematics) -> None:
+    from server.clock import ManualClock
+    from server.hardware.simulation import build_rig
+
+    def frames(seed: int) -> list[np.ndarray]:
+        scenario, source = load_scenario("outdoor-wind", [f"seed={seed}"])
+        clock = ManualClock()
+        rig = build_rig(build_world(scenario, kinematics, source), kinematics, clock)
+        images = []
+        for k in range(3):
+            clock.set(k / 30.0)
+            rig.arm.send_cartesian_velocity(np.array([0.0, 0.05, 0.0]), np.zeros(3))
+            images.append(rig.camera.read().image_bgr)
+        return images
+
+    first, again, other = frames(7), frames(7), frames(8)
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    assert not np.array_equal(first[0], other[0])

@@ -47,7 +47,8 @@ SPUR_RADIUS_RANGE_M = (0.003, 0.005)
 SPUR_SLANT = 0.8
 """A spur joins its limb up to this many spur lengths away from the point nearest its apple."""
 LIMB_MAX_ELEVATION_RAD = np.radians(35.0)
-BARK_BGR = (0.16, 0.22, 0.30)
+BARK_BGR = (0.19, 0.21, 0.245)
+"""Grey-brown apple bark (BGR albedo): real bark is far less saturated than the fruit."""
 LIMB_CLEARANCE_RANGE_M = (0.04, 0.09)
 """Height (m) of a limb above the stems of the apples it carries."""
 LIMB_LATERAL_OFFSET_M = 0.08
@@ -83,6 +84,9 @@ DISTRACTOR_STEM_LENGTH_RANGE_M = (0.015, 0.035)
 DISTRACTOR_MAX_STEM_TILT_RAD = 0.4
 VARIETIES: tuple[AppleVariety, ...] = ("red", "yellow", "bicolour")
 
+
+NEAR_FIELD_CLEARANCE_M = 0.25
+"""Least distance (m) from the camera's start position to any branch's surface."""
 
 CANOPY_DEPTH_FLATTENING = 0.75
 """Share of a neighbour's offset along the viewing axis that is removed (see _canopy_offset)."""
@@ -224,8 +228,10 @@ def _segment_samples(
 
 
 def _bark(rng: np.random.Generator) -> tuple[float, float, float]:
-    """Bark brown, each channel varied by up to 20 % so that branches do not look cloned."""
-    shade = np.clip(np.array(BARK_BGR) * rng.uniform(0.8, 1.2, 3), 0.0, 1.0)
+    """Bark grey-brown, brightness varied by up to 25 % and hue a little (5 % per channel) so
+    that branches do not look cloned without turning purple or green."""
+    shade = np.array(BARK_BGR) * rng.uniform(0.75, 1.25) * rng.uniform(0.95, 1.05, 3)
+    shade = np.clip(shade, 0.0, 1.0)
     return (float(shade[0]), float(shade[1]), float(shade[2]))
 
 
@@ -344,9 +350,14 @@ def _grow_spur(limb: BranchSpec, apple: AppleSpec, rng: np.random.Generator) -> 
 
 
 def _branch_clear_of_view(branch: BranchSpec, cone: ViewCone | None) -> bool:
-    return cone is None or not cone.intrudes(
-        _segment_samples(branch.start_m, branch.end_m), branch.radius_m
-    )
+    """Outside the kept-clear cone, and no branch within NEAR_FIELD_CLEARANCE_M of the camera
+    (a limb a hand's width from the lens would fill the frame)."""
+    if cone is None:
+        return True
+    near_camera = _segment_distance(cone.apex_m[None, :], branch.start_m, branch.end_m)[0]
+    if near_camera < NEAR_FIELD_CLEARANCE_M + branch.radius_m:
+        return False
+    return not cone.intrudes(_segment_samples(branch.start_m, branch.end_m), branch.radius_m)
 
 
 def _grow_bare_limb(
