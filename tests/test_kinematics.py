@@ -124,3 +124,15 @@ def test_camera_optical_axis_is_the_tool_approach_axis(kinematics: MicoKinematic
     for q in random_configurations(kinematics, 10, seed=6):
         T_ee, T_cam = kinematics.ee_pose(q), kinematics.camera_pose(q)
         assert np.allclose(T_cam[:3, 2], T_ee[:3, 2], atol=1e-12)
+
+
+def test_display_model_loads_meshes_and_agrees_with_pinocchio(kinematics: MicoKinematics) -> None:
+    """yourdfpy (the 3-D view's loader, an independent FK implementation) sees the same arm."""
+    from server.hardware.mico_description import load_display_model
+
+    display = load_display_model()
+    assert len(display.scene.geometry) >= 10
+    for q in random_configurations(kinematics, 5, seed=7):
+        display.update_cfg(np.concatenate([q, np.zeros(4)]))
+        T_display = display.get_transform("m1n6s200_end_effector", "world")
+        assert np.allclose(T_display, kinematics.ee_pose(q), atol=1e-9)

@@ -97,3 +97,15 @@ def resolve_package_uri(uri: str) -> str:
     if uri.startswith(prefix):
         return str(description_dir() / uri[len(prefix) :])
     return uri
+
+
+def load_display_model():
+    """The Mico as a ``yourdfpy.URDF`` with its meshes, for the 3-D view (viser)."""
+    import yourdfpy
+
+    return yourdfpy.URDF.load(
+        str(urdf_path()),
+        filename_handler=lambda fname: resolve_package_uri(fname),
+        load_meshes=True,
+        build_scene_graph=True,
+    )
