@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -115,8 +117,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     print(f"(one frame in {args.keep_every} also kept as frame_NNNNNN.jpg; Ctrl-C to stop)")
     deadline = time.monotonic() + args.duration if args.duration else None
     written = 0
+    stop_requested = threading.Event()
+    signal.signal(signal.SIGTERM, lambda _signum, _frame: stop_requested.set())
     try:
-        while deadline is None or time.monotonic() < deadline:
+        while not stop_requested.is_set() and (deadline is None or time.monotonic() < deadline):
             frame = rig.camera.read()
             if frame is None:
                 time.sleep(0.002)
