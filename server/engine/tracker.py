@@ -34,6 +34,7 @@ from server.engine.ellipse_fit import EllipseFit, RansacConfig, ransac_ellipse
 from server.engine.features import Ellipse
 
 BLACK_FRAME_MEAN_DN = 4.0
+_OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 SATURATED_FRAME_MEAN_DN = 250.0
 
 
@@ -53,6 +54,8 @@ class TrackerConfig:
     roi_scale: float = 1.6
     roi_growth: float = 1.5
     membership_threshold: float = 0.5
+    membership_threshold_range: tuple[float, float] = (0.35, 0.8)
+    membership_blur_px: float = 1.5
     annulus_inner: float = 0.6
     annulus_outer: float = 1.45
     gate_scale: float = 0.5
@@ -323,13 +326,31 @@ class AppleTracker:
         )
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
-        mask = fruit_probability(image_bgr[y0:y1, x0:x1]) > self.config.membership_threshold
-        yy, xx = np.ogrid[y0:y1, x0:x1]
-        mask &= (xx - roi.x_px) ** 2 + (yy - roi.y_px) ** 2 <= roi.radius_px**2
-        contours, _ = cv2.findContours(
-            mask.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0)
+        membership = cv2.GaussianBlur(
+            fruit_probability(image_bgr[y0:y1, x0:x1]), (0, 0), self.config.membership_blur_px
         )
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        distance = np.sqrt((xx - prior.xc) ** 2 + (yy - prior.yc) ** 2)
+        threshold = self._membership_threshold(membership, distance, prior)
+        mask = (membership > threshold) & (distance <= roi.radius_px)
+        mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, _OPENING_KERNEL)
+        contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
         return self._target_boundary(contours, prior, (width, height))
+
+    def _membership_threshold(
+        self, membership: np.ndarray, distance: np.ndarray, prior: Ellipse
+    ) -> float:
+        """Half-way between the apple's membership (inside half the predicted radius) and its
+        surroundings' (a ring outside it), so that greyish bark or a noisy backdrop next to the
+        apple does not merge with it; bounded so that a poor estimate cannot run away."""
+        radius = np.sqrt(prior.semi_major * prior.semi_minor)
+        inside = membership[distance <= 0.5 * radius]
+        outside = membership[(distance >= 1.25 * radius) & (distance <= 1.6 * radius)]
+        if inside.size == 0 or outside.size == 0:
+            return self.config.membership_threshold
+        midpoint = 0.5 * (float(np.median(inside)) + float(np.median(outside)))
+        low, high = self.config.membership_threshold_range
+        return float(np.clip(midpoint, low, high))
 
     def _target_boundary(
         self, contours, prior: Ellipse, size: tuple[int, int]
