@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from server.engine.features import Ellipse
+from server.engine.features import Ellipse, axis_angle_rad
 
 MIN_POINTS = 6
 
@@ -69,12 +69,7 @@ def ellipse_from_conic(conic: np.ndarray) -> Ellipse | None:
     if eigenvalues[0] <= 0.0:
         return None
     semi_axes = 1.0 / np.sqrt(eigenvalues)
-    major = eigenvectors[:, 0]
-    angle = float(np.arctan2(major[1], major[0]))
-    if angle <= -np.pi / 2:
-        angle += np.pi
-    elif angle > np.pi / 2:
-        angle -= np.pi
+    angle = axis_angle_rad(eigenvectors[:, 0])
     return Ellipse(
         float(centre[0]), float(centre[1]), float(semi_axes[0]), float(semi_axes[1]), angle
     )
@@ -107,7 +102,7 @@ def least_squares_ellipse(points: np.ndarray) -> Ellipse | None:
     if height > width:
         major, minor = minor, major
         angle += np.pi / 2
-    angle = float((angle + np.pi / 2) % np.pi - np.pi / 2)
+    angle = axis_angle_rad(np.array([np.cos(angle), np.sin(angle)]))
     return Ellipse(float(xc), float(yc), float(major), float(minor), angle)
 
 

@@ -70,13 +70,19 @@ def ellipse_from_features(features: np.ndarray) -> Ellipse:
     eigenvalues, eigenvectors = np.linalg.eigh(cov)
     if eigenvalues[0] <= 0.0:
         raise ValueError(f"moments do not describe an ellipse: {features}")
-    major_axis = eigenvectors[:, 1]
-    angle = float(np.arctan2(major_axis[1], major_axis[0]))
+    angle = axis_angle_rad(eigenvectors[:, 1])
+    return Ellipse(xc, yc, float(np.sqrt(eigenvalues[1])), float(np.sqrt(eigenvalues[0])), angle)
+
+
+def axis_angle_rad(direction: np.ndarray) -> float:
+    """Angle (rad) of an undirected axis from the image x axis, in (-pi/2, pi/2]: an ellipse's
+    orientation is defined only modulo pi."""
+    angle = float(np.arctan2(direction[1], direction[0]))
     if angle <= -np.pi / 2:
         angle += np.pi
     elif angle > np.pi / 2:
         angle -= np.pi
-    return Ellipse(xc, yc, float(np.sqrt(eigenvalues[1])), float(np.sqrt(eigenvalues[0])), angle)
+    return angle
 
 
 def project_sphere(center_cam: np.ndarray, radius: float) -> np.ndarray:
