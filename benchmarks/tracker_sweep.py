@@ -122,7 +122,7 @@ def main() -> None:
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     kinematics = MicoKinematics(urdf_xml())
-    console = Console()
+    console = Console(width=170)
     results: dict[str, dict] = {}
     total = sum(len(points) for points in SWEEPS.values())
     with Progress(console=console) as progress:

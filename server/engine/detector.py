@@ -293,9 +293,15 @@ for sub-pixel circles, and the pyramid's smoothing matches the sampling step."""
 PREFILTER_RADIUS_PX = 12.0
 """The prefilter samples the coarser level where the Hough radius is 12-24 px."""
 
-PREFILTER_MIN_CONTRAST = 0.05
-"""A Hough circle is refined only if its inside is at least slightly more fruit-coloured than
-its outside: a loose bound (the circle is not yet refined) that skips most circles on leaves."""
+PREFILTER_MIN_SUPPORT = 0.35
+"""A Hough circle is refined only if at least a quarter of its rays cross a fruit-to-background
+edge near its radius (with half the usual fall, in the wide rim rings): a loose bound (the
+circle is not yet refined, and half of an accepted apple's outline may be hidden) that skips
+most circles on leaves."""
+
+RIM_INNER, RIM_OUTER = (0.7, 0.95), (1.05, 1.3)
+"""Radial extents (multiples of r) of the rings the prefilter compares: wide enough to hold the
+outline of a Hough circle whose radius or centre is off by a tenth of the radius."""
 
 EDGE_HALF_WIDTH_PX = 1.5
 """Half the span (px at the sampled level) over which the fall across the outline is taken:
@@ -348,7 +354,10 @@ class _Evidence:
     fill: np.ndarray
     """Mean membership of the inner ring."""
     contrast: np.ndarray
-    """Median over rays of inner minus outer ring membership."""
+    """Median, over the rays that cross the outline, of the fall from the narrow inner ring to
+    the wide outer ring: measured on the visible arc only, so a leaf over the middle of the
+    apple (or over half its outline) does not lower it, and high only when the background
+    stays non-fruit beyond the outline."""
 
 
 def _pyramid(membership: np.ndarray, levels: int) -> list[np.ndarray]:
@@ -466,13 +475,25 @@ def _ring_mean(profiles: np.ndarray, ring: tuple[float, float]) -> np.ndarray:
 def _evidence(level_image: np.ndarray, circles: np.ndarray, min_edge_drop: float) -> _Evidence:
     """Support, fill and contrast of circles (C x 3, level px), see `_Evidence`."""
     profiles = _sample_rays(level_image, circles, EVIDENCE_RADII, EVIDENCE_RAYS)
-    falls = _ring_mean(profiles, NEAR_INNER) - _ring_mean(profiles, NEAR_OUTER)
-    inner, outer = _ring_mean(profiles, INNER_RING), _ring_mean(profiles, OUTER_RING)
+    near_inner = _ring_mean(profiles, NEAR_INNER)
+    crossing = near_inner - _ring_mean(profiles, NEAR_OUTER) >= min_edge_drop
+    rim_contrast = np.where(crossing, near_inner - _ring_mean(profiles, OUTER_RING), np.nan)
+    contrast = np.zeros(len(circles))
+    seen = crossing.any(axis=1)
+    contrast[seen] = np.nanmedian(rim_contrast[seen], axis=1)
     return _Evidence(
-        support=(falls >= min_edge_drop).mean(axis=1),
-        fill=inner.mean(axis=1),
-        contrast=np.median(inner - outer, axis=1),
+        support=crossing.mean(axis=1),
+        fill=_ring_mean(profiles, INNER_RING).mean(axis=1),
+        contrast=contrast,
     )
+
+
+def _rim_support(level_image: np.ndarray, circles: np.ndarray, min_edge_drop: float) -> np.ndarray:
+    """Fraction of rays of unrefined circles (C x 3, level px) whose wide rim rings differ by
+    half the outline fall (see PREFILTER_MIN_SUPPORT)."""
+    profiles = _sample_rays(level_image, circles, EVIDENCE_RADII, SEARCH_RAYS)
+    falls = _ring_mean(profiles, RIM_INNER) - _ring_mean(profiles, RIM_OUTER)
+    return (falls >= 1.0 * min_edge_drop).mean(axis=1)
 
 
 def _by_octave(
@@ -490,8 +511,8 @@ def _prefilter(pyramid: list[np.ndarray], circles: np.ndarray, min_edge_drop: fl
     """Mask of the raw Hough circles (full-resolution px) worth refining."""
     keep = np.zeros(len(circles), dtype=bool)
     for index, level, scale in _by_octave(circles, len(pyramid), PREFILTER_RADIUS_PX):
-        evidence = _evidence(pyramid[level], circles[index] / scale, min_edge_drop)
-        keep[index] = evidence.contrast >= PREFILTER_MIN_CONTRAST
+        support = _rim_support(pyramid[level], circles[index] / scale, min_edge_drop)
+        keep[index] = support >= PREFILTER_MIN_SUPPORT
     return keep
 
 

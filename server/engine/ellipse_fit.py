@@ -194,3 +194,53 @@ def _refine(points: np.ndarray, inliers: np.ndarray, config: RansacConfig) -> El
     if ellipse is None or inliers.sum() < MIN_POINTS:
         return None
     return EllipseFit(ellipse, points[inliers], float(inliers.mean()))
+
+
+def outward_normals(ellipse: Ellipse, points: np.ndarray) -> np.ndarray:
+    """Unit outward normals (N, 2) of the ellipse's level set through each point (px)."""
+    c, s = np.cos(ellipse.angle_rad), np.sin(ellipse.angle_rad)
+    dx, dy = points[:, 0] - ellipse.xc, points[:, 1] - ellipse.yc
+    u = (c * dx + s * dy) / ellipse.semi_major**2
+    v = (-s * dx + c * dy) / ellipse.semi_minor**2
+    normals = np.column_stack([c * u - s * v, s * u + c * v])
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+
+
+def refine_to_edges(
+    fit: EllipseFit,
+    membership: np.ndarray,
+    origin_px: tuple[int, int],
+    search_px: float = 4.0,
+    step_px: float = 0.5,
+    min_drop: float = 0.02,
+) -> EllipseFit:
+    """Move each inlier to the steepest fall of ``membership`` along its outward normal and refit.
+
+    A threshold contour sits where membership crosses the threshold, which on the shaded side of
+    an apple (weaker colour) lies inside the true outline; the steepest fall does not depend on
+    the level. ``membership`` covers the image from ``origin_px`` (x0, y0); positions are px.
+    """
+    points = fit.inliers
+    normals = outward_normals(fit.ellipse, points)
+    offsets = np.arange(-search_px, search_px + step_px / 2, step_px)
+    samples = points[:, None, :] + offsets[None, :, None] * normals[:, None, :]
+    map_x = (samples[..., 0] - origin_px[0]).astype(np.float32)
+    map_y = (samples[..., 1] - origin_px[1]).astype(np.float32)
+    values = cv2.remap(membership, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    drops = values[:, :-1] - values[:, 1:]
+    best = np.argmax(drops, axis=1)
+    rows = np.arange(len(points))
+    left = drops[rows, np.clip(best - 1, 0, drops.shape[1] - 1)]
+    right = drops[rows, np.clip(best + 1, 0, drops.shape[1] - 1)]
+    peak = drops[rows, best]
+    curvature = left - 2.0 * peak + right
+    shift = np.where(
+        curvature < 0, 0.5 * (left - right) / np.where(curvature < 0, curvature, -1), 0
+    )
+    along = offsets[best] + step_px / 2.0 + np.clip(shift, -0.5, 0.5) * step_px
+    keep = peak > min_drop
+    edges = points[keep] + along[keep, None] * normals[keep]
+    refined = least_squares_ellipse(edges)
+    if refined is None:
+        return fit
+    return EllipseFit(refined, edges, fit.inlier_ratio)

@@ -30,7 +30,7 @@ import numpy as np
 from server.engine.camera import CameraIntrinsics
 from server.engine.decision import DecisionConfig, DecisionMatrix, Expectation, Selection
 from server.engine.detector import Candidate, DetectorConfig, detect_candidates, fruit_probability
-from server.engine.ellipse_fit import EllipseFit, RansacConfig, ransac_ellipse
+from server.engine.ellipse_fit import EllipseFit, RansacConfig, ransac_ellipse, refine_to_edges
 from server.engine.features import Ellipse
 
 BLACK_FRAME_MEAN_DN = 4.0
@@ -301,20 +301,25 @@ class AppleTracker:
         self.decision.reinforce(fit.ellipse.xc, fit.ellipse.yc, radius, self.config.decision_decay)
 
     def _fit_in_roi(self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse) -> EllipseFit | None:
-        points = self._boundary_points(image_bgr, roi, prior)
-        if points is None:
+        boundary = self._boundary_points(image_bgr, roi, prior)
+        if boundary is None:
             return None
+        points, membership, origin = boundary
         prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
         gate = max(self.config.gate_scale * prior_radius, self.config.min_gate_px)
         if self.state is TrackerState.LOST:
             gate = max(gate, roi.radius_px - prior_radius)
-        return ransac_ellipse(points, self._rng, self.config.ransac, prior=prior, gate_px=gate)
+        fit = ransac_ellipse(points, self._rng, self.config.ransac, prior=prior, gate_px=gate)
+        if fit is None:
+            return None
+        return refine_to_edges(fit, membership, origin)
 
     def _boundary_points(
         self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse
-    ) -> np.ndarray | None:
+    ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]] | None:
         """Chain-code boundary points (px) of the apple-coloured regions in the ROI that belong
-        to the target: those whose contour runs mostly near the predicted outline."""
+        to the target (those whose contour runs mostly near the predicted outline), with the
+        ROI's membership map and its origin (x0, y0) in the image."""
         height, width = image_bgr.shape[:2]
         x0, x1 = (
             int(max(0, roi.x_px - roi.radius_px)),
@@ -335,7 +340,8 @@ class AppleTracker:
         mask = (membership > threshold) & (distance <= roi.radius_px)
         mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, _OPENING_KERNEL)
         contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
-        return self._target_boundary(contours, prior, (width, height))
+        points = self._target_boundary(contours, prior, (width, height))
+        return None if points is None else (points, membership, (x0, y0))
 
     def _membership_threshold(
         self, membership: np.ndarray, distance: np.ndarray, prior: Ellipse
