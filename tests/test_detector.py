@@ -241,3 +241,33 @@ def test_plain_hough_baseline_finds_a_clean_disc_with_unit_scores() -> None:
     best = nearest(circles, 160.0, 120.0)
     assert math.hypot(best.x_px - 160.0, best.y_px - 120.0) < 3.0
     assert abs(best.r_px - 50.0) < 5.0
+
+
+def hidden_outline_fraction(
+    x_px: float, y_px: float, r_px: float, polygon_px: list[tuple[int, int]]
+) -> float:
+    """Fraction of the circle's outline (sampled every degree) that lies inside the polygon."""
+    contour = np.array(polygon_px, np.float32)
+    angles = np.radians(np.arange(360))
+    points = zip(x_px + r_px * np.cos(angles), y_px + r_px * np.sin(angles), strict=True)
+    return float(np.mean([cv2.pointPolygonTest(contour, p, False) >= 0 for p in points]))
+
+
+@pytest.mark.parametrize(
+    "leaf_px",
+    [
+        [(255, 205), (330, 150), (395, 200), (350, 262), (300, 268)],
+        [(285, 200), (345, 195), (390, 240), (362, 292), (305, 280)],
+    ],
+    ids=["leaf-over-the-top", "leaf-over-the-middle-and-right"],
+)
+def test_apple_behind_a_leaf_is_found_with_its_whole_circle(leaf_px) -> None:
+    """A leaf hides the middle of the apple and 30-50 % of its outline; the circle of the
+    whole apple, not of its visible part, is found."""
+    apple = (320.0, 240.0, 50.0)
+    hidden = hidden_outline_fraction(*apple, leaf_px)
+    assert 0.3 <= hidden <= 0.5, hidden
+    image = leafy_background(480, 640, seed=8)
+    draw_apple(image, *apple, RED_BGR)
+    occlude(image, leaf_px)
+    assert_found(detect_candidates(image, CONFIG), *apple)

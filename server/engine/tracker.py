@@ -60,7 +60,8 @@ class TrackerConfig:
     annulus_outer: float = 1.45
     gate_scale: float = 0.5
     min_gate_px: float = 12.0
-    max_radius_change: float = 1.35
+    max_radius_change: float = 1.2
+    axis_ratio_tolerance: float = 0.85
     min_visible_fraction: float = 0.3
     decision_decay: float = 0.8
     five_dof: bool = False
@@ -309,7 +310,8 @@ class AppleTracker:
         gate = max(self.config.gate_scale * prior_radius, self.config.min_gate_px)
         if self.state is TrackerState.LOST:
             gate = max(gate, roi.radius_px - prior_radius)
-        fit = ransac_ellipse(points, self._rng, self.config.ransac, prior=prior, gate_px=gate)
+        ransac = replace(self.config.ransac, min_axis_ratio=self._min_axis_ratio(prior))
+        fit = ransac_ellipse(points, self._rng, ransac, prior=prior, gate_px=gate)
         if fit is None:
             return None
         return refine_to_edges(fit, membership, origin)
@@ -342,6 +344,16 @@ class AppleTracker:
         contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
         points = self._target_boundary(contours, prior, (width, height))
         return None if points is None else (points, membership, (x0, y0))
+
+    def _min_axis_ratio(self, prior: Ellipse) -> float:
+        """Least minor/major axis ratio an apple's image can have at the predicted position.
+
+        A sphere seen at an angle theta off the optical axis projects to an ellipse with axis
+        ratio about cos(theta) = 1 / sqrt(1 + x^2 + y^2) (x, y normalised); apples are not
+        perfect spheres, hence the tolerance. Elongated fits are outlines that ran up a stem or
+        along a branch."""
+        x, y = self.intrinsics.to_normalised(np.array([prior.xc, prior.yc]))
+        return self.config.axis_ratio_tolerance / float(np.sqrt(1.0 + x * x + y * y))
 
     def _membership_threshold(
         self, membership: np.ndarray, distance: np.ndarray, prior: Ellipse
