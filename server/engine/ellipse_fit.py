@@ -26,6 +26,7 @@ class RansacConfig:
     iterations: int = 160
     inlier_threshold_px: float = 1.5
     min_axis_ratio: float = 0.5
+    max_radius_factor: float = 1.5
     refine_rounds: int = 2
 
 
@@ -116,7 +117,8 @@ def ransac_ellipse(
     """The ellipse best supported by ``points`` (N, 2) px, or None.
 
     With a ``prior`` (the predicted target), hypotheses whose centre lies farther than
-    ``gate_px`` from the prior's centre or whose mean radius differs by more than a factor 1.5
+    ``gate_px`` from the prior's centre or whose mean radius differs by more than a factor
+    ``max_radius_factor``
     are discarded: the fit must describe the tracked apple, not a neighbour whose outline happens
     to be in the same boundary.
     """
@@ -177,7 +179,8 @@ def _plausible(
         prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
         ratio = radius_px / prior_radius
         valid &= np.hypot(*(centres_px - (prior.xc, prior.yc)).T) <= gate_px
-        valid &= (ratio > 1.0 / 1.5) & (ratio < 1.5)
+        limit = config.max_radius_factor
+        valid &= (ratio > 1.0 / limit) & (ratio < limit)
     return valid
 
 

@@ -58,9 +58,10 @@ class TrackerConfig:
     membership_blur_px: float = 1.5
     annulus_inner: float = 0.6
     annulus_outer: float = 1.45
-    gate_scale: float = 0.5
-    min_gate_px: float = 12.0
-    max_radius_change: float = 1.2
+    gate_scale: float = 0.2
+    min_gate_px: float = 8.0
+    max_radius_change: float = 1.1
+    max_radius_change_lost: float = 1.35
     axis_ratio_tolerance: float = 0.85
     min_visible_fraction: float = 0.3
     decision_decay: float = 0.8
@@ -167,6 +168,8 @@ class AppleTracker:
         self._last_t_s: float | None = None
         self._roi_radius_px = 0.0
         self._pending: Selection | None = None
+        self._settled = False
+        """Whether the target's size is known from a fit (not only from a detection)."""
         self._candidates: tuple[Candidate, ...] = ()
         self.restart()
 
@@ -244,6 +247,7 @@ class AppleTracker:
         self._velocity_px_s = np.zeros(2)
         self._roi_radius_px = self.config.roi_scale * r
         self._pending = None
+        self._settled = False
         self._set_state(TrackerState.TRACKING, reason)
 
     def _predicted(self, t_s: float) -> Ellipse:
@@ -297,6 +301,7 @@ class AppleTracker:
             step = np.array([fit.ellipse.xc - self._target.xc, fit.ellipse.yc - self._target.yc])
             self._velocity_px_s = 0.5 * self._velocity_px_s + 0.5 * step / (t_s - self._last_t_s)
         self._target = fit.ellipse
+        self._settled = True
         radius = np.sqrt(fit.ellipse.semi_major * fit.ellipse.semi_minor)
         self._roi_radius_px = self.config.roi_scale * radius
         self.decision.reinforce(fit.ellipse.xc, fit.ellipse.yc, radius, self.config.decision_decay)
@@ -308,9 +313,15 @@ class AppleTracker:
         points, membership, origin = boundary
         prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
         gate = max(self.config.gate_scale * prior_radius, self.config.min_gate_px)
-        if self.state is TrackerState.LOST:
+        radius_factor = self.config.max_radius_change
+        if self.state is TrackerState.LOST or not self._settled:
             gate = max(gate, roi.radius_px - prior_radius)
-        ransac = replace(self.config.ransac, min_axis_ratio=self._min_axis_ratio(prior))
+            radius_factor = self.config.max_radius_change_lost
+        ransac = replace(
+            self.config.ransac,
+            min_axis_ratio=self._min_axis_ratio(prior),
+            max_radius_factor=radius_factor,
+        )
         fit = ransac_ellipse(points, self._rng, ransac, prior=prior, gate_px=gate)
         if fit is None:
             return None
@@ -399,7 +410,11 @@ class AppleTracker:
         prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
         ratio = radius / prior_radius
         limit = self.config.max_radius_change
-        if self.state is TrackerState.TRACKING and not 1.0 / limit <= ratio <= limit:
+        if (
+            self._settled
+            and self.state is TrackerState.TRACKING
+            and not 1 / limit <= ratio <= limit
+        ):
             return f"fitted radius changed by a factor {ratio:.2f}"
         if self._visible_fraction(fit) < self.config.min_visible_fraction:
             return f"only {self._visible_fraction(fit):.0%} of the outline visible"
