@@ -35,6 +35,21 @@ from server.engine.features import Ellipse
 
 BLACK_FRAME_MEAN_DN = 4.0
 _OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+INNER_SAMPLE_PX = 3.0
+"""How far inside a boundary point its colour is sampled (px)."""
+MIN_CHROMA_FOR_HUE = 8.0
+"""Lab chroma below which a pixel's hue is not trusted (glare, deep shade, grey)."""
+HUE_MARGIN_DEG = 15.0
+HUE_LEARNING_RATE = 0.2
+
+
+def hue_and_chroma(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lab hue angle (deg, in (-180, 180]) and chroma of every pixel of a BGR image."""
+    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
+    a_star, b_star = lab[..., 1] - 128.0, lab[..., 2] - 128.0
+    return np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
+
+
 SATURATED_FRAME_MEAN_DN = 250.0
 
 
@@ -170,6 +185,7 @@ class AppleTracker:
         self._pending: Selection | None = None
         self._settled = False
         """Whether the target's size is known from a fit (not only from a detection)."""
+        self._hue_range_deg: tuple[float, float] | None = None
         self._candidates: tuple[Candidate, ...] = ()
         self.restart()
 
@@ -248,6 +264,7 @@ class AppleTracker:
         self._roi_radius_px = self.config.roi_scale * r
         self._pending = None
         self._settled = False
+        self._hue_range_deg = None
         self._set_state(TrackerState.TRACKING, reason)
 
     def _predicted(self, t_s: float) -> Ellipse:
@@ -265,6 +282,7 @@ class AppleTracker:
             return self._lose(t_s, roi, failure)
         assert fit is not None
         self._accept(fit, t_s)
+        self._learn_hue(image_bgr, fit.ellipse)
         visible = self._visible_fraction(fit)
         features_px = ellipse_features_px(fit.ellipse, self.config.five_dof)
         reason = "tracking" if self.state is TrackerState.TRACKING else "re-acquired in the ROI"
@@ -354,7 +372,11 @@ class AppleTracker:
         mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, _OPENING_KERNEL)
         contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
         points = self._target_boundary(contours, prior, (width, height))
-        return None if points is None else (points, membership, (x0, y0))
+        if points is not None and self._hue_range_deg is not None:
+            points = self._same_colour_side(points, image_bgr[y0:y1, x0:x1], (x0, y0), prior)
+        if points is None or len(points) < 6:
+            return None
+        return points, membership, (x0, y0)
 
     def _min_axis_ratio(self, prior: Ellipse) -> float:
         """Least minor/major axis ratio an apple's image can have at the predicted position.
@@ -365,6 +387,48 @@ class AppleTracker:
         along a branch."""
         x, y = self.intrinsics.to_normalised(np.array([prior.xc, prior.yc]))
         return self.config.axis_ratio_tolerance / float(np.sqrt(1.0 + x * x + y * y))
+
+    def _same_colour_side(
+        self, points: np.ndarray, roi_bgr: np.ndarray, origin: tuple[int, int], prior: Ellipse
+    ) -> np.ndarray:
+        """Keep the boundary points whose inner side has the target's hue (or too little colour
+        to tell: glare, deep shade). Where a neighbouring apple of another colour touches the
+        target, the merged outline's foreign part is dropped before the fit."""
+        towards_centre = np.array([prior.xc, prior.yc]) - points
+        towards_centre /= np.maximum(np.linalg.norm(towards_centre, axis=1, keepdims=True), 1e-9)
+        inner = points + INNER_SAMPLE_PX * towards_centre - origin
+        cols = np.clip(np.round(inner[:, 0]).astype(int), 0, roi_bgr.shape[1] - 1)
+        rows = np.clip(np.round(inner[:, 1]).astype(int), 0, roi_bgr.shape[0] - 1)
+        hue, chroma = hue_and_chroma(roi_bgr[rows, cols][None, :, :])
+        low, high = self._hue_range_deg
+        foreign = (chroma[0] > MIN_CHROMA_FOR_HUE) & ((hue[0] < low) | (hue[0] > high))
+        return points[~foreign]
+
+    def _learn_hue(self, image_bgr: np.ndarray, ellipse: Ellipse) -> None:
+        """Follow the target's hue range (5th-95th percentile of its coloured pixels, widened by
+        HUE_MARGIN_DEG) inside the inner part of the fitted outline, as a running average."""
+        radius = 0.7 * np.sqrt(ellipse.semi_major * ellipse.semi_minor)
+        height, width = image_bgr.shape[:2]
+        x0, x1 = int(max(0, ellipse.xc - radius)), int(min(width, ellipse.xc + radius + 1))
+        y0, y1 = int(max(0, ellipse.yc - radius)), int(min(height, ellipse.yc + radius + 1))
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return
+        hue, chroma = hue_and_chroma(image_bgr[y0:y1, x0:x1])
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        inside = (xx - ellipse.xc) ** 2 + (yy - ellipse.yc) ** 2 <= radius**2
+        coloured = hue[inside & (chroma > MIN_CHROMA_FOR_HUE)]
+        if coloured.size < 20:
+            return
+        low, high = np.percentile(coloured, [5.0, 95.0])
+        observed = (float(low) - HUE_MARGIN_DEG, float(high) + HUE_MARGIN_DEG)
+        if self._hue_range_deg is None:
+            self._hue_range_deg = observed
+        else:
+            rate = HUE_LEARNING_RATE
+            self._hue_range_deg = (
+                (1 - rate) * self._hue_range_deg[0] + rate * observed[0],
+                (1 - rate) * self._hue_range_deg[1] + rate * observed[1],
+            )
 
     def _membership_threshold(
         self, membership: np.ndarray, distance: np.ndarray, prior: Ellipse
