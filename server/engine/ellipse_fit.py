@@ -27,6 +27,9 @@ class RansacConfig:
     inlier_threshold_px: float = 1.5
     min_axis_ratio: float = 0.5
     max_radius_factor: float = 1.5
+    max_scoring_points: int = 150
+    """Hypotheses are scored on an evenly spaced subset of at most about this many points (the
+    contour is ordered, so the subset covers the whole outline); inliers use every point."""
     refine_rounds: int = 2
 
 
@@ -133,10 +136,11 @@ def ransac_ellipse(
     valid = _plausible(conics, config, prior, gate_px, origin, scale)
     if not valid.any():
         return None
-    distances = sampson_distance(conics[valid], unit) * scale
+    stride = max(1, len(points) // config.max_scoring_points)
+    distances = sampson_distance(conics[valid], unit[::stride]) * scale
     support = (distances < config.inlier_threshold_px).sum(axis=1)
-    best = int(np.argmax(support))
-    inliers = distances[best] < config.inlier_threshold_px
+    best = conics[valid][int(np.argmax(support))]
+    inliers = sampson_distance(best[None, :], unit)[0] * scale < config.inlier_threshold_px
     return _refine(points, inliers, config)
 
 
