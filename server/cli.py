@@ -170,11 +170,10 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
 def _cmd_track(args: argparse.Namespace) -> int:
     """Detector and tracker alone along a scripted approach, scored against ground truth."""
+    from server.scenario import load_world
     from server.track_run import ApproachScript, run_tracking
 
     overrides = [*args.set, *([f"seed={args.seed}"] if args.seed is not None else [])]
-    from server.scenario import load_world
-
     world = load_world(args.scenario, _kinematics(), overrides)
     script = ApproachScript(approach_s=args.approach_s, hold_s=args.hold_s)
     run = _with_progress(
