@@ -14,12 +14,14 @@ so that no parameter has to be tuned per image. This module implements that sear
    demands a decreasing fraction of a full circle's outline.
 3. Duplicates across passes and bands are merged (centre distance and radius ratio); how many
    passes found a circle is kept as evidence.
-4. Each merged circle whose inside is more fruit-coloured than its outside is refined on a
-   pyramid level of the membership map by an integro-differential search (the circle across
-   which the ray-averaged membership falls most, robust to partial occlusion), then measured:
-   the fraction of rays crossing an outline at its radius (boundary support), the fill and the
-   contrast between inner and outer rings. Circles with too little support or contrast are
-   dropped, the rest scored in [0, 1] and de-duplicated (non-maximum suppression).
+4. Each merged circle with a fruit-to-background edge on at least a quarter of its rim is
+   refined on a pyramid level of the membership map by an integro-differential search (the
+   circle across which the ray-averaged membership falls most, robust to partial occlusion),
+   then measured: the fraction of rays crossing an outline at its radius (boundary support),
+   the fill, and the contrast across the visible arc only (a leaf over the middle of an
+   occluded apple does not count against it, so the circle of the whole apple is kept).
+   Circles with too little support or contrast are dropped, the rest scored in [0, 1] and
+   de-duplicated (non-maximum suppression).
 
 Bad input: anything that is not a non-empty H x W x 3 uint8 array raises ValueError (a programming
 error in the caller). A well-formed image without usable content (all black, saturated, uniform,
@@ -70,7 +72,7 @@ class DetectorConfig:
     arbitrary photograph, from the image size (`for_image`). Speed knobs: `hough_radius_px`
     (the downscale of the coarse passes) and the finest of `boundary_fractions` (the loosest
     pass finds most circles and costs most, in the Hough transform and in the refinement). The
-    defaults take about 25 ms per 640 x 480 frame on one core (benchmarks/detector_real.py);
+    defaults take about 23 ms per 640 x 480 frame on one core (benchmarks/detector_real.py);
     hough_radius_px=10 with boundary_fractions=(0.6, 0.45, 0.3) is about 20 % faster.
     """
 
@@ -91,7 +93,8 @@ class DetectorConfig:
     """Smallest fraction of rays that cross an apple outline on the circle: the paper's tracker
     loses apples with more than half of the boundary occluded."""
     min_contrast: float = 0.3
-    """Smallest median fall of membership from inside to outside the circle."""
+    """Smallest median fall of membership from just inside the outline to the wide outer ring,
+    over the rays that cross the outline."""
     max_candidates: int = 64
     """Upper bound on Hough circles kept per pass (bounds the run time on cluttered images)."""
 
