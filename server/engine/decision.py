@@ -16,8 +16,12 @@ scene: only the ``max_candidates`` best candidates enter a cycle (with all N can
 weight 2/(N+1) would make selection time grow with clutter), and the position terms of c_s are
 divided by the principal point's coordinates (x_p, y_p) rather than by the expected point's, which
 the paper's formula does and which blows up for a point tapped near the image border. With the
-defaults (prior 0.25, T = 1.4, at most 5 candidates) a consistently detected apple is selected
-after 2 cycles when it is alone and after at most 5 among 5 or more candidates.
+defaults (prior 0.8, T = 1.9, at most 5 candidates) a consistently detected apple at the
+expected point is selected after 2 cycles when it is alone and after at most 5 among any number
+of candidates; one far from the expected point needs at most 5 cycles among up to 4 candidates
+and more among more. The prior is that strong on purpose: the expectation comes from the
+planner's model or the operator's tap, and an apple there that the detector misses in some
+frames (partly occluded) must still win against a neighbour that is seen every time.
 
 D lives on a grid downsampled by ``downsample`` (px per cell) so that an update costs well under
 a millisecond; coordinates in and out are image pixels.
@@ -60,9 +64,9 @@ class Expectation:
 class DecisionConfig:
     """Parameters of the decision matrix (see the module docstring for the defaults' reason)."""
 
-    downsample: int = 4
-    prior_amplitude: float = 0.25
-    threshold: float = 1.4
+    downsample: int = 2
+    prior_amplitude: float = 0.8
+    threshold: float = 1.9
     max_candidates: int = 5
 
     def __post_init__(self) -> None:

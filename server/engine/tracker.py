@@ -74,6 +74,8 @@ class TrackerConfig:
     annulus_inner: float = 0.6
     annulus_outer: float = 1.45
     gate_scale: float = 0.2
+    lost_gate_scale: float = 0.5
+    reacquire_distance_scale: float = 0.75
     min_gate_px: float = 8.0
     max_radius_change: float = 1.1
     max_radius_change_lost: float = 1.35
@@ -186,14 +188,19 @@ class AppleTracker:
         self._settled = False
         """Whether the target's size is known from a fit (not only from a detection)."""
         self._hue_range_deg: tuple[float, float] | None = None
+        self._lost_target: Ellipse | None = None
         self._candidates: tuple[Candidate, ...] = ()
         self.restart()
 
-    def restart(self, x_px: float | None = None, y_px: float | None = None) -> None:
-        """Search again, expecting the target at (x, y) px (default: the principal point)."""
+    def restart(
+        self, x_px: float | None = None, y_px: float | None = None, r_px: float | None = None
+    ) -> None:
+        """Search again, expecting the target at (x, y) px (default: the principal point) with
+        radius r px (default: the expected radius); any apple may be selected."""
         x = self.intrinsics.cx_px if x_px is None else x_px
         y = self.intrinsics.cy_px if y_px is None else y_px
-        self.decision.reset(Expectation(x, y, self.expected_radius_px))
+        self.decision.reset(Expectation(x, y, self.expected_radius_px if r_px is None else r_px))
+        self._lost_target = None
         self._target = None
         self._pending = None
         self._velocity_px_s = np.zeros(2)
@@ -248,6 +255,14 @@ class AppleTracker:
                 f"max D {self.decision.peak()[0]:.2f} <= T {self.decision.config.threshold}",
             )
             return self._result(t_s)
+        if self._lost_target is not None and not self._is_lost_target(selection.candidate):
+            candidate = selection.candidate
+            self._set_state(
+                TrackerState.SELECTING,
+                f"candidate at ({candidate.x_px:.0f}, {candidate.y_px:.0f}) px is not the lost "
+                "target; still searching (pick an apple to choose another)",
+            )
+            return self._result(t_s)
         if self.config.require_confirmation:
             self._pending = selection
             self._set_state(TrackerState.SELECTING, "selected; waiting for operator confirmation")
@@ -257,6 +272,19 @@ class AppleTracker:
         )
         return self._track(image_bgr, t_s)
 
+    def _is_lost_target(self, candidate: Candidate) -> bool:
+        """Whether a re-selected candidate can be the apple that was lost (where it was, the
+        same size): after a reset the tracker never silently switches to a neighbour."""
+        lost = self._lost_target
+        assert lost is not None
+        radius = float(np.sqrt(lost.semi_major * lost.semi_minor))
+        moved = np.hypot(candidate.x_px - lost.xc, candidate.y_px - lost.yc)
+        ratio = candidate.r_px / radius
+        limit = self.config.max_radius_change_lost
+        return bool(
+            moved <= self.config.reacquire_distance_scale * radius and 1 / limit <= ratio <= limit
+        )
+
     def _begin_tracking(self, candidate: Candidate, reason: str) -> None:
         r = candidate.r_px
         self._target = Ellipse(candidate.x_px, candidate.y_px, r, r, 0.0)
@@ -265,6 +293,7 @@ class AppleTracker:
         self._pending = None
         self._settled = False
         self._hue_range_deg = None
+        self._lost_target = None
         self._set_state(TrackerState.TRACKING, reason)
 
     def _predicted(self, t_s: float) -> Ellipse:
@@ -300,8 +329,10 @@ class AppleTracker:
     def _lose(self, t_s: float, roi: Roi, failure: str) -> TrackResult:
         height, width = self.intrinsics.height_px, self.intrinsics.width_px
         if self._roi_radius_px >= np.hypot(width, height):
-            assert self._target is not None
-            self.restart(self._target.xc, self._target.yc)
+            lost = self._target
+            assert lost is not None
+            self.restart(lost.xc, lost.yc, float(np.sqrt(lost.semi_major * lost.semi_minor)))
+            self._lost_target = lost
             self.reason = f"ROI covers the image and the target is gone ({failure}); searching"
             return self._result(t_s)
         self._roi_radius_px *= self.config.roi_growth
@@ -332,8 +363,9 @@ class AppleTracker:
         prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
         gate = max(self.config.gate_scale * prior_radius, self.config.min_gate_px)
         radius_factor = self.config.max_radius_change
+        if self.state is TrackerState.LOST:
+            gate = max(gate, self.config.lost_gate_scale * prior_radius)
         if self.state is TrackerState.LOST or not self._settled:
-            gate = max(gate, roi.radius_px - prior_radius)
             radius_factor = self.config.max_radius_change_lost
         ransac = replace(
             self.config.ransac,
@@ -391,18 +423,21 @@ class AppleTracker:
     def _same_colour_side(
         self, points: np.ndarray, roi_bgr: np.ndarray, origin: tuple[int, int], prior: Ellipse
     ) -> np.ndarray:
-        """Keep the boundary points whose inner side has the target's hue (or too little colour
-        to tell: glare, deep shade). Where a neighbouring apple of another colour touches the
-        target, the merged outline's foreign part is dropped before the fit."""
+        """Drop the boundary points whose inner side is fruit of another hue than the target's:
+        where a neighbouring apple of another colour touches the target, the merged outline's
+        foreign part goes before the fit. Points whose inner side is not fruit-coloured (a leaf
+        over a thin rim, glare, deep shade) stay."""
         towards_centre = np.array([prior.xc, prior.yc]) - points
         towards_centre /= np.maximum(np.linalg.norm(towards_centre, axis=1, keepdims=True), 1e-9)
         inner = points + INNER_SAMPLE_PX * towards_centre - origin
         cols = np.clip(np.round(inner[:, 0]).astype(int), 0, roi_bgr.shape[1] - 1)
         rows = np.clip(np.round(inner[:, 1]).astype(int), 0, roi_bgr.shape[0] - 1)
-        hue, chroma = hue_and_chroma(roi_bgr[rows, cols][None, :, :])
+        samples = roi_bgr[rows, cols][None, :, :]
+        hue, chroma = hue_and_chroma(samples)
+        fruit_like = fruit_probability(samples)[0] > 0.5
         low, high = self._hue_range_deg
-        foreign = (chroma[0] > MIN_CHROMA_FOR_HUE) & ((hue[0] < low) | (hue[0] > high))
-        return points[~foreign]
+        other_hue = (chroma[0] > MIN_CHROMA_FOR_HUE) & ((hue[0] < low) | (hue[0] > high))
+        return points[~(fruit_like & other_hue)]
 
     def _learn_hue(self, image_bgr: np.ndarray, ellipse: Ellipse) -> None:
         """Follow the target's hue range (5th-95th percentile of its coloured pixels, widened by

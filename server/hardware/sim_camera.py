@@ -86,7 +86,8 @@ class SimulatedXtion:
     def read(self) -> Frame | None:
         """The newest frame whose capture time the clock has reached and that was not returned
         yet, or None. Its ``seq`` counts capture slots since the camera started, so gaps in it
-        show the drops."""
+        show the drops. The first frame comes with a settled auto-gain, as from a real camera
+        that was streaming before anyone looked."""
         newest_index = math.floor(self._clock.now() * self.fps + CAPTURE_TIME_TOLERANCE_FRAMES)
         if newest_index < self._next_index:
             return None
@@ -94,7 +95,10 @@ class SimulatedXtion:
         self._next_index = newest_index + 1
         stamp_s = newest_index / self.fps
         T_base_cam = np.array(self._pose_provider(stamp_s), dtype=float)
-        frame = self._capture(stamp_s, T_base_cam, self._sensor, newest_index - self._first_index)
+        settling = SNAPSHOT_SETTLE_FRAMES if self._frames_produced == 0 else 0
+        frame = self._capture(
+            stamp_s, T_base_cam, self._sensor, newest_index - self._first_index, settling
+        )
         self._frames_produced += 1
         return frame
 
