@@ -23,7 +23,11 @@ MIN_POINTS = 6
 class RansacConfig:
     """RANSAC parameters: hypotheses per fit, inlier distance (px), and the sanity gate."""
 
-    iterations: int = 160
+    iterations: int = 100
+    """Hypotheses per batch; batches are drawn until the standard RANSAC bound for the best
+    inlier ratio so far is met (``confidence``), at most ``max_iterations``."""
+    max_iterations: int = 800
+    confidence: float = 0.99
     inlier_threshold_px: float = 1.5
     min_axis_ratio: float = 0.5
     max_radius_factor: float = 1.5
@@ -49,6 +53,27 @@ def conic_from_points(points: np.ndarray) -> np.ndarray:
     design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1)
     _, _, vt = np.linalg.svd(design)
     return vt[..., -1, :]
+
+
+def circle_conics(triples: np.ndarray) -> np.ndarray:
+    """Conics (K, 6), unit norm, of the circles through point triples (K, 3, 2).
+
+    An apple's image is nearly a circle, and a circle needs three points where a general
+    conic needs five: among outline points diluted by a leaf's edge, an all-inlier triple is far
+    more likely to be drawn. Collinear triples give degenerate rows that fail the shape test.
+    """
+    p1, p2, p3 = triples[:, 0], triples[:, 1], triples[:, 2]
+    a = p2 - p1
+    b = p3 - p1
+    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    safe = np.where(np.abs(cross) > 1e-12, cross, 1e-12)
+    a2, b2 = (a * a).sum(1), (b * b).sum(1)
+    cx = p1[:, 0] + (b[:, 1] * a2 - a[:, 1] * b2) / (2.0 * safe)
+    cy = p1[:, 1] + (a[:, 0] * b2 - b[:, 0] * a2) / (2.0 * safe)
+    r2 = (p1[:, 0] - cx) ** 2 + (p1[:, 1] - cy) ** 2
+    ones = np.ones_like(cx)
+    conics = np.column_stack([ones, 0 * ones, ones, -2 * cx, -2 * cy, cx * cx + cy * cy - r2])
+    return conics / np.linalg.norm(conics, axis=1, keepdims=True)
 
 
 def sampson_distance(conics: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -131,17 +156,36 @@ def ransac_ellipse(
     origin = points.mean(axis=0)
     scale = max(float(np.abs(points - origin).max()), 1.0)
     unit = (points - origin) / scale
-    samples = rng.integers(0, len(points), size=(config.iterations, 5))
-    conics = conic_from_points(unit[samples])
-    valid = _plausible(conics, config, prior, gate_px, origin, scale)
-    if not valid.any():
+    scoring = unit[:: max(1, len(points) // config.max_scoring_points)]
+    best, best_support, drawn = None, 0, 0
+    while drawn < _required_iterations(best_support / len(scoring), config):
+        samples = rng.integers(0, len(points), size=(config.iterations, 5))
+        drawn += config.iterations
+        conics = np.concatenate(
+            [conic_from_points(unit[samples]), circle_conics(unit[samples[:, :3]])]
+        )
+        conics = conics[_plausible(conics, config, prior, gate_px, origin, scale)]
+        if not len(conics):
+            continue
+        support = (sampson_distance(conics, scoring) * scale < config.inlier_threshold_px).sum(1)
+        if support.max() > best_support:
+            best, best_support = conics[int(np.argmax(support))], int(support.max())
+    if best is None:
         return None
-    stride = max(1, len(points) // config.max_scoring_points)
-    distances = sampson_distance(conics[valid], unit[::stride]) * scale
-    support = (distances < config.inlier_threshold_px).sum(axis=1)
-    best = conics[valid][int(np.argmax(support))]
     inliers = sampson_distance(best[None, :], unit)[0] * scale < config.inlier_threshold_px
     return _refine(points, inliers, config)
+
+
+def _required_iterations(inlier_ratio: float, config: RansacConfig) -> int:
+    """Hypotheses needed to draw one all-inlier 5-point sample with probability
+    ``config.confidence`` at this inlier ratio, between one batch and ``max_iterations``."""
+    all_inliers = inlier_ratio**5
+    if all_inliers >= 1.0:
+        return config.iterations
+    if all_inliers <= 0.0:
+        return config.max_iterations
+    needed = np.log(1.0 - config.confidence) / np.log(1.0 - all_inliers)
+    return int(np.clip(needed, config.iterations, config.max_iterations))
 
 
 def conic_geometry(conics: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -71,8 +71,12 @@ class TrackerConfig:
     membership_threshold: float = 0.5
     membership_threshold_range: tuple[float, float] = (0.35, 0.8)
     membership_blur_px: float = 1.5
-    annulus_inner: float = 0.6
-    annulus_outer: float = 1.45
+    annulus: tuple[float, float] = (0.85, 1.15)
+    """Band around the predicted outline (x radius) where the target's boundary points are
+    looked for once its size is known from a fit; points elsewhere (a leaf's edge across the
+    apple, neighbours) would only dilute RANSAC's samples."""
+    annulus_unsettled: tuple[float, float] = (0.6, 1.45)
+    """The wider band right after a detection, whose radius is less accurate."""
     gate_scale: float = 0.2
     lost_gate_scale: float = 0.5
     reacquire_distance_scale: float = 0.75
@@ -256,13 +260,16 @@ class AppleTracker:
             )
             return self._result(t_s)
         if self._lost_target is not None and not self._is_lost_target(selection.candidate):
-            candidate = selection.candidate
-            self._set_state(
-                TrackerState.SELECTING,
-                f"candidate at ({candidate.x_px:.0f}, {candidate.y_px:.0f}) px is not the lost "
-                "target; still searching (pick an apple to choose another)",
-            )
-            return self._result(t_s)
+            candidate = self._lost_target_candidate()
+            if candidate is None:
+                refused = selection.candidate
+                self._set_state(
+                    TrackerState.SELECTING,
+                    f"candidate at ({refused.x_px:.0f}, {refused.y_px:.0f}) px is not the lost "
+                    "target; still searching (pick an apple to choose another)",
+                )
+                return self._result(t_s)
+            selection = replace(selection, candidate=candidate)
         if self.config.require_confirmation:
             self._pending = selection
             self._set_state(TrackerState.SELECTING, "selected; waiting for operator confirmation")
@@ -271,6 +278,17 @@ class AppleTracker:
             selection.candidate, f"selected after {selection.cycles} cycles (max D > T)"
         )
         return self._track(image_bgr, t_s)
+
+    def _lost_target_candidate(self) -> Candidate | None:
+        """This cycle's candidate that can be the lost apple and where D exceeds T, if any: D's
+        highest peak may belong to a neighbour, which must not be taken instead."""
+        threshold = self.decision.config.threshold
+        eligible = [
+            c
+            for c in self._candidates
+            if self._is_lost_target(c) and self.decision.value_at(c.x_px, c.y_px) > threshold
+        ]
+        return max(eligible, key=lambda c: self.decision.value_at(c.x_px, c.y_px), default=None)
 
     def _is_lost_target(self, candidate: Candidate) -> bool:
         """Whether a re-selected candidate can be the apple that was lost (where it was, the
@@ -440,18 +458,21 @@ class AppleTracker:
         return points[~(fruit_like & other_hue)]
 
     def _learn_hue(self, image_bgr: np.ndarray, ellipse: Ellipse) -> None:
-        """Follow the target's hue range (5th-95th percentile of its coloured pixels, widened by
-        HUE_MARGIN_DEG) inside the inner part of the fitted outline, as a running average."""
+        """Follow the target's hue range (5th-95th percentile of its fruit-coloured pixels inside
+        the inner part of the fitted outline, widened by HUE_MARGIN_DEG) as a running average.
+        Only fruit-coloured pixels count: a leaf over the apple's middle is not its skin."""
         radius = 0.7 * np.sqrt(ellipse.semi_major * ellipse.semi_minor)
         height, width = image_bgr.shape[:2]
         x0, x1 = int(max(0, ellipse.xc - radius)), int(min(width, ellipse.xc + radius + 1))
         y0, y1 = int(max(0, ellipse.yc - radius)), int(min(height, ellipse.yc + radius + 1))
         if x1 - x0 < 4 or y1 - y0 < 4:
             return
-        hue, chroma = hue_and_chroma(image_bgr[y0:y1, x0:x1])
+        patch = image_bgr[y0:y1, x0:x1]
+        hue, chroma = hue_and_chroma(patch)
         yy, xx = np.ogrid[y0:y1, x0:x1]
         inside = (xx - ellipse.xc) ** 2 + (yy - ellipse.yc) ** 2 <= radius**2
-        coloured = hue[inside & (chroma > MIN_CHROMA_FOR_HUE)]
+        skin = inside & (chroma > MIN_CHROMA_FOR_HUE) & (fruit_probability(patch) > 0.5)
+        coloured = hue[skin]
         if coloured.size < 20:
             return
         low, high = np.percentile(coloured, [5.0, 95.0])
@@ -484,8 +505,8 @@ class AppleTracker:
         self, contours, prior: Ellipse, size: tuple[int, int]
     ) -> np.ndarray | None:
         prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
-        inner = self.config.annulus_inner * prior_radius
-        outer = self.config.annulus_outer * prior_radius
+        band = self.config.annulus if self._settled else self.config.annulus_unsettled
+        inner, outer = band[0] * prior_radius, band[1] * prior_radius
         kept = []
         for contour in contours:
             points = contour.reshape(-1, 2).astype(np.float64)
