@@ -529,12 +529,9 @@ class AppleTracker:
         radius = np.sqrt(fit.ellipse.semi_major * fit.ellipse.semi_minor)
         prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
         ratio = radius / prior_radius
-        limit = self.config.max_radius_change
-        if (
-            self._settled
-            and self.state is TrackerState.TRACKING
-            and not 1 / limit <= ratio <= limit
-        ):
+        settled = self._settled and self.state is TrackerState.TRACKING
+        limit = self.config.max_radius_change if settled else self.config.max_radius_change_lost
+        if not 1 / limit <= ratio <= limit:
             return f"fitted radius changed by a factor {ratio:.2f}"
         if self._visible_fraction(fit) < self.config.min_visible_fraction:
             return f"only {self._visible_fraction(fit):.0%} of the outline visible"
