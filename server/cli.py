@@ -189,6 +189,65 @@ def _cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
+def _controller_config(args: argparse.Namespace):
+    from server.engine.controller import ControllerConfig, InteractionChoice
+
+    return ControllerConfig(
+        interaction=InteractionChoice(args.interaction),
+        fixed_gain=args.fixed_gain,
+        secondary_task=not args.no_secondary_task,
+        convergence_threshold=args.threshold,
+    )
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    """One servo job in simulation, scored against ground truth."""
+    from server.scenario import load_world
+    from server.servo_run import RunOptions, run_servo, save_record
+
+    overrides = [*args.set, *([f"seed={args.seed}"] if args.seed is not None else [])]
+    world = load_world(args.scenario, _kinematics(), overrides)
+    options = RunOptions(
+        controller=_controller_config(args),
+        hold_s=args.hold_s,
+        from_model=args.from_model,
+        command_space=args.command_space,
+        duration_s=args.duration,
+    )
+
+    def work(progress):
+        report = None if progress is None else lambda t, total: progress(round(t, 2), total)
+        return run_servo(world, _kinematics(), options, progress=report)
+
+    run = _with_progress(f"servoing {world.scenario.name}", work, quiet=args.json)
+    if args.record is not None:
+        from server.report import draw_report
+
+        save_record(run, args.record)
+        draw_report(args.record)
+    if args.json:
+        print(json.dumps(run.summary, indent=2))
+    else:
+        for key, value in run.summary.items():
+            print(f"{key:28s} {value}")
+        if args.record is not None:
+            print(f"record and figure in {args.record}")
+    return 0 if run.summary["converged"] else 1
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    """Draw the paper's figure for a recorded run."""
+    from server.report import draw_report
+
+    try:
+        out = draw_report(args.run_dir, args.out)
+    except (FileNotFoundError, ValueError, KeyError) as error:
+        print(f"orchard-servo report: {error}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0
+
+
 def _with_progress(description: str, work, quiet: bool):
     """Run ``work(progress)`` with a rich progress bar on stderr (none when quiet)."""
     if quiet:
@@ -252,6 +311,46 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--hold-s", type=float, default=1.0, help="hold at the end (s)")
     track.add_argument("--json", action="store_true", help="print the summary as JSON")
     track.set_defaults(handler=_cmd_track)
+
+    run = sub.add_parser("run", help="one servo job in simulation (JSON summary, record)")
+    _add_scenario_args(run)
+    run.add_argument("--seed", type=int, help="override the scenario's master seed")
+    run.add_argument("--json", action="store_true", help="print the summary as JSON")
+    run.add_argument("--record", type=Path, help="folder for the time series, frames and figure")
+    run.add_argument(
+        "--interaction",
+        choices=("current", "desired", "mean"),
+        default="current",
+        help="interaction matrix the law inverts (default current)",
+    )
+    run.add_argument(
+        "--fixed-gain", type=float, help="the paper's constant-gain law instead of adaptive"
+    )
+    run.add_argument(
+        "--no-secondary-task", action="store_true", help="no null-space task toward the normal"
+    )
+    run.add_argument(
+        "--threshold", type=float, default=1e-4, help="convergence: sum of squared errors"
+    )
+    run.add_argument(
+        "--from-model",
+        action="store_true",
+        help="first move to the initial view pose from the apple's sphere model",
+    )
+    run.add_argument(
+        "--command-space",
+        choices=("cartesian", "joint"),
+        default="cartesian",
+        help="send Cartesian tool twists or joint rates (damped least squares)",
+    )
+    run.add_argument("--hold-s", type=float, default=2.0, help="hold after convergence (s)")
+    run.add_argument("--duration", type=float, help="give up after this long (simulated s)")
+    run.set_defaults(handler=_cmd_run)
+
+    report = sub.add_parser("report", help="draw the paper's figure for a recorded run")
+    report.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a folder from run --record")
+    report.add_argument("--out", type=Path, help="PNG to write (default RUN_DIR/figure.png)")
+    report.set_defaults(handler=_cmd_report)
 
     bench = sub.add_parser("bench", help="run a benchmark")
     bench_sub = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")

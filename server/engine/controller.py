@@ -98,6 +98,9 @@ class ControllerConfig:
     max_angular_rad_s: float = 1.0
     linear_deadband_m_s: float = 0.025
     angular_deadband_rad_s: float = 0.15
+    speed_margin: float = 0.97
+    """Commands stay this fraction inside the arm's speed limits (its first-order response
+    and the Jacobian's change within a tick then never carry the tool past them)."""
     deadband_margin: float = 1.25
     """A lifted part is sent at this multiple of its deadband."""
     hold_tolerance_m: float = 0.002
@@ -297,6 +300,23 @@ def camera_twist_to_tool_twist(
     v_ee = twist_transform(T_ee_cam) @ np.asarray(v_cam, dtype=float)
     R = T_base_ee[:3, :3]
     return np.concatenate([R @ v_ee[:3], R @ v_ee[3:]])
+
+
+def limit_tool_speed(
+    v_cam: np.ndarray, v_base: np.ndarray, config: ControllerConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scale a command (camera and tool twist together) so that the tool twist the arm limits
+    stays ``speed_margin`` inside the arm's linear and angular limits: the camera sits off the
+    tool point, so a camera twist within the limits can still ask the tool for more, and the
+    arm would then clip it, changing the direction of the motion."""
+    limited = saturate_twist(
+        v_base,
+        config.speed_margin * config.max_linear_m_s,
+        config.speed_margin * config.max_angular_rad_s,
+    )
+    norm = np.linalg.norm(v_base)
+    factor = 1.0 if norm == 0 else float(np.linalg.norm(limited) / norm)
+    return np.asarray(v_cam) * factor, limited
 
 
 def apple_center_base(center_cam_m: np.ndarray, T_base_cam: np.ndarray) -> np.ndarray:
