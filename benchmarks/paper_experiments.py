@@ -1,0 +1,182 @@
+"""The paper's experiments reproduced in simulation: every built-in scenario over N seeds.
+
+    .venv/bin/python benchmarks/paper_experiments.py [--seeds 20] [--jobs 2] [--out DIR]
+
+For each scenario and seed, one servo job with the adaptive law (and the secondary task), and
+beside it the same run with the paper's fixed-gain law, and with the adaptive law but no
+secondary task. Prints a table and writes ``paper_experiments.json`` (every run's summary and
+the aggregates) and one figure per scenario (the first seed's run) under ``figures/``.
+Also runs the occlusion scenario at 0.5 and 0.6 of the outline hidden.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from server.bench_render import machine_info
+
+LAWS = {
+    "adaptive": {},
+    "fixed": {"fixed_gain": 0.5},
+    "adaptive-no-secondary": {"secondary_task": False},
+}
+EXTRA_CASES = (
+    ("occlusion@0.5", "occlusion", ["target.occlusion=0.5"]),
+    ("occlusion@0.6", "occlusion", ["target.occlusion=0.6"]),
+)
+
+
+def _one(case: str, scenario: str, overrides: list[str], seed: int, law: str, figure_dir):
+    """Run one job in a worker process; returns its summary (and draws a figure if asked)."""
+    from server.engine.controller import ControllerConfig
+    from server.engine.kinematics import MicoKinematics
+    from server.hardware.mico_description import urdf_xml
+    from server.report import draw_report
+    from server.scenario import load_world
+    from server.servo_run import RunOptions, run_servo, save_record
+
+    kinematics = MicoKinematics(urdf_xml())
+    world = load_world(scenario, kinematics, [*overrides, f"seed={seed}"])
+    options = RunOptions(controller=ControllerConfig(**LAWS[law]), duration_s=12.0)
+    run = run_servo(world, kinematics, options)
+    summary = dict(run.summary, case=case)
+    if figure_dir is not None:
+        record = Path(figure_dir) / f"{case}-{law}"
+        save_record(run, record)
+        draw_report(record, Path(figure_dir) / f"{case}-{law}.png")
+    return summary
+
+
+def _aggregate(runs: list[dict]) -> dict:
+    converged = [r for r in runs if r["converged"]]
+
+    def median(key, rows):
+        values = [r[key] for r in rows if r[key] is not None]
+        return statistics.median(values) if values else None
+
+    return {
+        "runs": len(runs),
+        "success_rate": len(converged) / len(runs) if runs else 0.0,
+        "time_to_converge_s_median": median("time_to_converge_s", converged),
+        "straight_line_s": median("straight_line_s", runs),
+        "final_error_median": median("final_error", converged),
+        "final_position_error_mm_median": median("final_position_error_mm", converged),
+        "final_position_error_mm_max": max(
+            (r["final_position_error_mm"] for r in converged), default=None
+        ),
+        "final_view_angle_deg_median": median("final_view_angle_deg", converged),
+        "hold_position_rms_mm_median": median("hold_position_rms_mm", converged),
+        "hold_oscillation_mm_median": median("hold_oscillation_mm", converged),
+        "max_linear_speed_m_s": max((r["max_linear_speed_m_s"] for r in runs), default=None),
+        "max_angular_speed_rad_s": max((r["max_angular_speed_rad_s"] for r in runs), default=None),
+        "max_deadband_stall_s": max((r["max_deadband_stall_s"] for r in runs), default=None),
+        "identity_switches": sum(r["identity_switches"] for r in runs),
+        "wrong_target_runs": sum(1 for r in runs if not r["selected_correct_target"]),
+        "failure_reasons": sorted({r["reason"] for r in runs if not r["converged"]}),
+    }
+
+
+def _fmt(value, digits=2) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes")
+    parser.add_argument("--laws", default=",".join(LAWS), help="comma-separated subset")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    args = parser.parse_args()
+    from server.scenario import builtin_names
+
+    cases = [(name, name, []) for name in builtin_names()] + list(EXTRA_CASES)
+    laws = args.laws.split(",")
+    figure_dir = args.out / "figures"
+    figure_dir.mkdir(parents=True, exist_ok=True)
+    tasks = [
+        (case, scenario, overrides, seed, law, str(figure_dir) if seed == 0 else None)
+        for case, scenario, overrides in cases
+        for law in laws
+        for seed in range(args.seeds)
+    ]
+    results: list[dict] = []
+    console = Console(stderr=True)
+    with Progress(console=console) as progress, ProcessPoolExecutor(args.jobs) as pool:
+        bar = progress.add_task("servo runs", total=len(tasks))
+        futures = [pool.submit(_one, *task) for task in tasks]
+        for future in as_completed(futures):
+            results.append(future.result())
+            progress.advance(bar)
+    for row in results:
+        row["law_key"] = (
+            "fixed"
+            if row["law"] == "fixed"
+            else ("adaptive" if row["secondary_task"] else "adaptive-no-secondary")
+        )
+    aggregates = {
+        f"{case}/{law}": _aggregate(
+            [r for r in results if r["case"] == case and r["law_key"] == law]
+        )
+        for case, _, _ in cases
+        for law in laws
+    }
+    table = Table(title=f"servo runs over {args.seeds} seeds (simulated time)")
+    for column in (
+        "case / law",
+        "success",
+        "t conv s",
+        "line s",
+        "pos err mm",
+        "view deg",
+        "hold rms mm",
+        "max v m/s",
+        "max w rad/s",
+        "stall s",
+        "switches",
+    ):
+        table.add_column(column)
+    for key, a in aggregates.items():
+        table.add_row(
+            key,
+            f"{a['success_rate']:.0%}",
+            _fmt(a["time_to_converge_s_median"]),
+            _fmt(a["straight_line_s"]),
+            _fmt(a["final_position_error_mm_median"], 1),
+            _fmt(a["final_view_angle_deg_median"], 1),
+            _fmt(a["hold_position_rms_mm_median"], 1),
+            _fmt(a["max_linear_speed_m_s"], 3),
+            _fmt(a["max_angular_speed_rad_s"], 3),
+            _fmt(a["max_deadband_stall_s"]),
+            str(a["identity_switches"]),
+        )
+    Console().print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    out = args.out / "paper_experiments.json"
+    out.write_text(
+        json.dumps(
+            {
+                "machine": machine_info(),
+                "seeds": args.seeds,
+                "aggregates": aggregates,
+                "runs": sorted(results, key=lambda r: (r["case"], r["law_key"], r["seed"])),
+            },
+            indent=1,
+        )
+    )
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
