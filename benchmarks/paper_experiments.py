@@ -95,6 +95,9 @@ def _fmt(value, digits=2) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument(
+        "--baseline-seeds", type=int, help="seeds for the comparison laws (default: --seeds)"
+    )
     parser.add_argument("--jobs", type=int, default=2, help="worker processes")
     parser.add_argument("--laws", default=",".join(LAWS), help="comma-separated subset")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
@@ -103,13 +106,14 @@ def main() -> None:
 
     cases = [(name, name, []) for name in builtin_names()] + list(EXTRA_CASES)
     laws = args.laws.split(",")
+    baseline_seeds = args.seeds if args.baseline_seeds is None else args.baseline_seeds
     figure_dir = args.out / "figures"
     figure_dir.mkdir(parents=True, exist_ok=True)
     tasks = [
         (case, scenario, overrides, seed, law, str(figure_dir) if seed == 0 else None)
         for case, scenario, overrides in cases
         for law in laws
-        for seed in range(args.seeds)
+        for seed in range(args.seeds if law == "adaptive" else baseline_seeds)
     ]
     results: list[dict] = []
     console = Console(stderr=True)

@@ -285,10 +285,11 @@ def _summarise(world, loop, scorer, spec, converged_at, wall, options) -> dict:
     final_error = next((e for e in reversed(s["error_norm"]) if e is not None), None)
     identities = [i for i in scorer.identities if i is not None]
     switches = sum(1 for a, b in itertools.pairwise(identities) if a != b)
+    # the second half of the hold: the settled behaviour (wind oscillation), not the transient
     hold = [
         p
         for p, t in zip(s["position_error_mm"], s["t_s"], strict=True)
-        if converged_at is not None and t >= converged_at
+        if converged_at is not None and t >= converged_at + options.hold_s / 2
     ]
     return {
         "scenario": world.scenario.name,

@@ -203,7 +203,10 @@ class ServoLoop:
         self._pending_results: list[tuple[float, TrackResult, Frame]] = []
         self._result: TrackResult | None = None
         self._result_frame: Frame | None = None
-        self._result_visible_s: float | None = None
+        self._tracked: TrackResult | None = None
+        self._tracked_visible_s: float | None = None
+        """The latest result with features and when it became visible: servoing coasts on it
+        through a few untracked frames (``stale_frames``), then stops the arm."""
         self.tracker: AppleTracker | None = None
         self.state = EngineState.IDLE
         self.reason = "no job"
@@ -286,7 +289,8 @@ class ServoLoop:
             self._result_frame = frame
             if result is not None:
                 self._result = result
-                self._result_visible_s = visible_s
+                if result.tracked:
+                    self._tracked, self._tracked_visible_s = result, visible_s
 
     def _vision(self, action: Callable[[AppleTracker], None]) -> None:
         with self._vision_lock:
@@ -380,6 +384,7 @@ class ServoLoop:
         self._monitor = ConvergenceMonitor(controller.convergence_threshold, controller.settle_s)
         self._last_output = None
         self._result = None
+        self._tracked = self._tracked_visible_s = None
         self._log("INFO", f"job {spec.job_id} started")
         if spec.apple_model is not None:
             self._plan_view(spec, now)
@@ -415,6 +420,7 @@ class ServoLoop:
             self.tracker = tracker
             self._pending_results = []
         self._result = None
+        self._tracked = self._tracked_visible_s = None
         self._set_state(now, EngineState.ACQUIRING, "looking for the target apple")
 
     def _run_state(self, now: float, arm_state: ArmState) -> np.ndarray:
@@ -461,18 +467,18 @@ class ServoLoop:
             )
 
     def _features_fresh(self, now: float) -> bool:
-        if self._result_visible_s is None:
+        if self._tracked_visible_s is None:
             return False
         max_age = self.config.stale_frames / self.config.camera_fps
-        return now - self._result_visible_s <= max_age + 1e-9
+        return now - self._tracked_visible_s <= max_age + 1e-9
 
     def _servo(self, now: float, arm_state: ArmState, result: TrackResult | None) -> np.ndarray:
         job = self._job
         assert job is not None
-        if result is None or not result.tracked or not self._features_fresh(now):
+        if not self._features_fresh(now):
             if job.untracked_since_s is None:
                 job.untracked_since_s = now
-                why = "features stale" if result is not None and result.tracked else "target lost"
+                why = "target lost" if result is None or not result.tracked else "features stale"
                 self._log("WARNING", f"{why}: holding the arm")
             if now - job.untracked_since_s > self.config.lost_timeout_s:
                 self._halt(now, EngineState.FAILED, "target lost")
@@ -485,7 +491,8 @@ class ServoLoop:
         T_base_cam = self.kinematics.camera_pose(arm_state.joints_rad)
         normal_cam = self._normal_cam(job, T_base_cam)
         try:
-            output = compute_control(result.features, job.controller, normal_cam)
+            assert self._tracked is not None
+            output = compute_control(self._tracked.features, job.controller, normal_cam)
         except ValueError as error:
             self._halt(now, EngineState.FAILED, f"non-finite or degenerate features: {error}")
             return np.zeros(6)
