@@ -156,3 +156,17 @@ def test_bad_features_are_an_error():
         compute_control(np.array([0.0, 0.0, np.nan, 0.0, 0.01]), ControllerConfig())
     with pytest.raises(ValueError):
         compute_control(np.zeros(4), ControllerConfig())
+
+
+def test_ellipse_noise_does_not_become_large_velocities():
+    """A measured ellipse is never exactly a sphere's image: noise in the moments must not be
+    amplified by the tiny extra singular values it creates (the law keeps the sphere's rank)."""
+    config = ControllerConfig(apple_diameter_m=2 * RADIUS)
+    clean = project_sphere(np.array([0.017, -0.004, 0.5]), RADIUS)
+    rng = np.random.default_rng(11)
+    reference = compute_control(clean, config).v_cam_unscaled
+    for _ in range(20):
+        noisy = clean + np.concatenate([[0.0, 0.0], rng.normal(scale=2e-5, size=3)])
+        unscaled = compute_control(noisy, config).v_cam_unscaled
+        assert np.linalg.norm(unscaled[:3] - reference[:3]) < 0.05
+        assert np.linalg.norm(unscaled[3:] - reference[3:]) < 0.1

@@ -113,6 +113,8 @@ class ControllerConfig:
     """The criterion must hold this long (s) to count as converged."""
     pinv_rcond: float = 1e-6
     """Singular values below this fraction of the largest are treated as zero."""
+    feature_rank: int = 3
+    """Singular values kept in L^+: the rank of a sphere's features (see the note)."""
 
     def __post_init__(self) -> None:
         positive = {
@@ -208,11 +210,22 @@ def lift_above_deadband(
     return twist * max(factors), True
 
 
+def truncated_pinv(matrix: np.ndarray, rank: int, rcond: float) -> np.ndarray:
+    """Pseudo-inverse keeping at most ``rank`` singular values (and none below rcond times the
+    largest). A sphere's features have rank 3; a measured ellipse is never exactly a sphere's
+    image, and the tiny extra singular values its noise creates would turn that noise into
+    velocities of metres per second."""
+    U, sigma, Vt = np.linalg.svd(matrix, full_matrices=False)
+    keep = (np.arange(len(sigma)) < rank) & (sigma > rcond * sigma[0])
+    inverse = np.where(keep, 1.0 / np.where(keep, sigma, 1.0), 0.0)
+    return (Vt.T * inverse) @ U.T
+
+
 def _masked_pinv(L: np.ndarray, config: ControllerConfig) -> np.ndarray:
     """L^+ as a (6, 5) matrix; with five_dof the wz column is left out (its row of L^+ is 0)."""
     columns = 5 if config.five_dof else 6
     pinv = np.zeros((6, 5))
-    pinv[:columns] = np.linalg.pinv(L[:, :columns], rcond=config.pinv_rcond)
+    pinv[:columns] = truncated_pinv(L[:, :columns], config.feature_rank, config.pinv_rcond)
     return pinv
 
 
