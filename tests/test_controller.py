@@ -13,6 +13,7 @@ from server.engine.controller import (
     ControllerConfig,
     ConvergenceMonitor,
     InteractionChoice,
+    camera_to_tool_twist_map,
     camera_twist_to_tool_twist,
     compute_control,
     lift_above_deadband,
@@ -170,3 +171,27 @@ def test_ellipse_noise_does_not_become_large_velocities():
         unscaled = compute_control(noisy, config).v_cam_unscaled
         assert np.linalg.norm(unscaled[:3] - reference[:3]) < 0.05
         assert np.linalg.norm(unscaled[3:] - reference[3:]) < 0.1
+
+
+def test_deadband_and_limits_apply_to_the_tool_twist_not_the_camera_twist():
+    """The camera sits off the tool point: a camera twist that passes the deadband can reach
+    the arm below it (and one within the limits above them); the law judges the tool twist."""
+    T_ee_cam = make_transform(np.eye(3), [-0.07, 0.0, -0.02])
+    T_base_ee = make_transform(rotation_from_axis_angle([0, 0, 1], 0.3), [0.2, 0.1, 0.4])
+    command_map = camera_to_tool_twist_map(T_base_ee, T_ee_cam)
+    config = ControllerConfig(apple_diameter_m=2 * RADIUS)
+    rng = np.random.default_rng(2)
+    for distance in (0.21, 0.25, 0.5):
+        center = np.array([0.0, 0.0, distance]) + rng.normal(scale=0.01, size=3)
+        out = compute_control(project_sphere(center, RADIUS), config, None, command_map)
+        tool = command_map @ out.v_cam
+        assert np.linalg.norm(tool[:3]) <= 0.97 * 0.2 + 1e-9
+        assert np.linalg.norm(tool[3:]) <= 0.97 * 1.0 + 1e-9
+        if out.lifted:
+            assert np.linalg.norm(tool[:3]) >= 0.025 or np.linalg.norm(tool[3:]) >= 0.15, (
+                "a lifted command must pass the arm's deadband at the tool"
+            )
+    np.testing.assert_allclose(
+        command_map @ np.arange(6.0),
+        camera_twist_to_tool_twist(np.arange(6.0), T_base_ee, T_ee_cam),
+    )

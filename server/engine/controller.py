@@ -252,15 +252,41 @@ def secondary_velocity(
     return np.concatenate([np.cross(center, omega), omega])
 
 
+def _scale_in_command_space(
+    v: np.ndarray, remaining: np.ndarray, command_map: np.ndarray, config: ControllerConfig
+) -> tuple[np.ndarray, bool, bool]:
+    """Lift and saturate the camera twist v where the arm applies its deadband and limits: on
+    the commanded twist ``command_map @ v``. Returns (v, lifted, saturated)."""
+    commanded = command_map @ v
+    lifted = False
+    if config.fixed_gain is None:
+        raised, lifted = lift_above_deadband(commanded, command_map @ remaining, config)
+        if lifted:
+            v = v * (np.linalg.norm(raised) / np.linalg.norm(commanded))
+            commanded = command_map @ v
+    limited = saturate_twist(
+        commanded,
+        config.speed_margin * config.max_linear_m_s,
+        config.speed_margin * config.max_angular_rad_s,
+    )
+    norm = np.linalg.norm(commanded)
+    factor = 1.0 if norm == 0 else float(np.linalg.norm(limited) / norm)
+    return v * factor, lifted, factor < 1.0
+
+
 def compute_control(
     features: np.ndarray,
     config: ControllerConfig,
     normal_cam: np.ndarray | None = None,
+    command_map: np.ndarray | None = None,
 ) -> ControlOutput:
     """Evaluate the law for measured features s (normalised, (5,)).
 
     ``normal_cam`` is the inspection normal in the camera frame for the secondary task (None:
-    no secondary task). Raises ValueError for non-finite or degenerate features.
+    no secondary task). ``command_map`` (6x6) maps the camera twist to the twist the arm
+    receives, whose parts its deadband and limits apply to (see
+    :func:`camera_to_tool_twist_map`; default: the camera is the tool). Raises ValueError for
+    non-finite or degenerate features.
     """
     s = np.asarray(features, dtype=float)
     if s.shape != (5,) or not np.all(np.isfinite(s)):
@@ -285,20 +311,25 @@ def compute_control(
             v2[5] = 0.0
         v = v + v2
         remaining = remaining + v2 / config.secondary_gain
-    lifted = False
-    if config.fixed_gain is None:
-        v, lifted = lift_above_deadband(v, remaining, config)
-    saturated_v = saturate_twist(v, config.max_linear_m_s, config.max_angular_rad_s)
+    command_map = np.eye(6) if command_map is None else np.asarray(command_map, dtype=float)
+    v, lifted, saturated = _scale_in_command_space(v, remaining, command_map, config)
     return ControlOutput(
         error=error,
         error_norm=float(error @ error),
-        v_cam=saturated_v,
+        v_cam=v,
         v_cam_unscaled=unscaled,
         gain=float(gain),
         lifted=lifted,
-        saturated=bool(not np.allclose(saturated_v, v)),
+        saturated=saturated,
         center_cam_m=center,
     )
+
+
+def camera_to_tool_twist_map(T_base_ee: np.ndarray, T_ee_cam: np.ndarray) -> np.ndarray:
+    """The 6x6 matrix taking v_cam to v_base (see :func:`camera_twist_to_tool_twist`)."""
+    R = np.zeros((6, 6))
+    R[:3, :3] = R[3:, 3:] = T_base_ee[:3, :3]
+    return R @ twist_transform(T_ee_cam)
 
 
 def camera_twist_to_tool_twist(
@@ -310,26 +341,7 @@ def camera_twist_to_tool_twist(
     the twist from the camera to the end-effector origin; rotating both parts by R_base_ee then
     expresses it in base axes.
     """
-    v_ee = twist_transform(T_ee_cam) @ np.asarray(v_cam, dtype=float)
-    R = T_base_ee[:3, :3]
-    return np.concatenate([R @ v_ee[:3], R @ v_ee[3:]])
-
-
-def limit_tool_speed(
-    v_cam: np.ndarray, v_base: np.ndarray, config: ControllerConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """Scale a command (camera and tool twist together) so that the tool twist the arm limits
-    stays ``speed_margin`` inside the arm's linear and angular limits: the camera sits off the
-    tool point, so a camera twist within the limits can still ask the tool for more, and the
-    arm would then clip it, changing the direction of the motion."""
-    limited = saturate_twist(
-        v_base,
-        config.speed_margin * config.max_linear_m_s,
-        config.speed_margin * config.max_angular_rad_s,
-    )
-    norm = np.linalg.norm(v_base)
-    factor = 1.0 if norm == 0 else float(np.linalg.norm(limited) / norm)
-    return np.asarray(v_cam) * factor, limited
+    return camera_to_tool_twist_map(T_base_ee, T_ee_cam) @ np.asarray(v_cam, dtype=float)
 
 
 def apple_center_base(center_cam_m: np.ndarray, T_base_cam: np.ndarray) -> np.ndarray:

@@ -30,10 +30,10 @@ from server.engine.controller import (
     ControlOutput,
     ConvergenceMonitor,
     apple_center_base,
+    camera_to_tool_twist_map,
     camera_twist_to_tool_twist,
     compute_control,
     desired_features,
-    limit_tool_speed,
 )
 from server.engine.detector import Candidate, DetectorConfig
 from server.engine.features import ellipse_from_features
@@ -492,7 +492,10 @@ class ServoLoop:
         normal_cam = self._normal_cam(job, T_base_cam)
         try:
             assert self._tracked is not None
-            output = compute_control(self._tracked.features, job.controller, normal_cam)
+            command_map = camera_to_tool_twist_map(arm_state.T_base_ee, self.kinematics.T_ee_cam)
+            output = compute_control(
+                self._tracked.features, job.controller, normal_cam, command_map
+            )
         except ValueError as error:
             self._halt(now, EngineState.FAILED, f"non-finite or degenerate features: {error}")
             return np.zeros(6)
@@ -526,7 +529,6 @@ class ServoLoop:
         else:
             T_base_ee = arm_state.T_base_ee
         v_base = camera_twist_to_tool_twist(v_cam, T_base_ee, self.kinematics.T_ee_cam)
-        v_cam, v_base = limit_tool_speed(v_cam, v_base, self.config.controller)
         try:
             if self.config.command_space == "joint" and arm_state is not None:
                 self.arm.send_joint_velocity(np.degrees(self._joint_rates(v_cam, arm_state)))
