@@ -16,6 +16,7 @@ the processing time.
 from __future__ import annotations
 
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -51,6 +52,7 @@ from server.runtime.snapshot import (
 )
 
 CONTROL_PERIOD_S = 0.01
+GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass(frozen=True)
@@ -682,7 +684,12 @@ class RealtimeRunner:
         self.periods_s: list[float] = []
 
     def start(self) -> None:
-        """Start the vision and control threads."""
+        """Start the vision and control threads.
+
+        Shortens the interpreter's thread switch interval (process-wide) to
+        ``GIL_SWITCH_INTERVAL_S``: with the default 5 ms, pure-Python stretches of the vision
+        stage would delay control ticks by up to that much."""
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._running.set()
         self._threads = [
             threading.Thread(target=self._vision, name="vision", daemon=True),
