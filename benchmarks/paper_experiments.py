@@ -56,7 +56,8 @@ def _one(case: str, scenario: str, overrides: list[str], seed: int, law: str, fi
 
 
 def _aggregate(runs: list[dict]) -> dict:
-    converged = [r for r in runs if r["converged"]]
+    """Success is convergence on the right apple (converging onto a neighbour is a failure)."""
+    converged = [r for r in runs if r["converged"] and r["selected_correct_target"]]
 
     def median(key, rows):
         values = [r[key] for r in rows if r[key] is not None]
@@ -81,6 +82,9 @@ def _aggregate(runs: list[dict]) -> dict:
         "identity_switches": sum(r["identity_switches"] for r in runs),
         "wrong_target_runs": sum(1 for r in runs if not r["selected_correct_target"]),
         "failure_reasons": sorted({r["reason"] for r in runs if not r["converged"]}),
+        "converged_on_wrong_apple": sum(
+            1 for r in runs if r["converged"] and not r["selected_correct_target"]
+        ),
     }
 
 
@@ -92,6 +96,68 @@ def _fmt(value, digits=2) -> str:
     return str(value)
 
 
+MARKDOWN_COLUMNS = (
+    ("success_rate", "success", lambda v: f"{v:.0%}"),
+    ("time_to_converge_s_median", "t converge s (median)", lambda v: _fmt(v)),
+    ("straight_line_s", "straight line s", lambda v: _fmt(v)),
+    ("final_position_error_mm_median", "position err mm (median)", lambda v: _fmt(v, 1)),
+    ("final_position_error_mm_max", "position err mm (max)", lambda v: _fmt(v, 1)),
+    ("final_view_angle_deg_median", "view angle deg", lambda v: _fmt(v, 1)),
+    ("hold_position_rms_mm_median", "hold RMS mm", lambda v: _fmt(v, 1)),
+    ("max_linear_speed_m_s", "max v m/s", lambda v: _fmt(v, 3)),
+    ("max_angular_speed_rad_s", "max w rad/s", lambda v: _fmt(v, 2)),
+    ("max_deadband_stall_s", "deadband stall s", lambda v: _fmt(v)),
+    ("wrong_target_runs", "wrong apple", str),
+)
+
+
+def markdown_table(aggregates: dict) -> str:
+    """The aggregates as a Markdown table (one row per case and law)."""
+    header = "| case / law | runs | " + " | ".join(c[1] for c in MARKDOWN_COLUMNS) + " |"
+    rule = "|" + "---|" * (len(MARKDOWN_COLUMNS) + 2)
+    rows = [
+        f"| {key} | {a['runs']} | " + " | ".join(f(a[k]) for k, _, f in MARKDOWN_COLUMNS) + " |"
+        for key, a in aggregates.items()
+        if a["runs"]
+    ]
+    return "\n".join([header, rule, *rows]) + "\n"
+
+
+def _run_all(cases, laws, seeds: int, baseline_seeds: int, jobs: int, out: Path) -> list[dict]:
+    figure_dir = out / "figures"
+    figure_dir.mkdir(parents=True, exist_ok=True)
+    tasks = [
+        (case, scenario, overrides, seed, law, str(figure_dir) if seed == 0 else None)
+        for case, scenario, overrides in cases
+        for law in laws
+        for seed in range(seeds if law == "adaptive" else baseline_seeds)
+    ]
+    results: list[dict] = []
+    with Progress(console=Console(stderr=True)) as progress, ProcessPoolExecutor(jobs) as pool:
+        bar = progress.add_task("servo runs", total=len(tasks))
+        futures = [pool.submit(_one, *task) for task in tasks]
+        for future in as_completed(futures):
+            results.append(future.result())
+            progress.advance(bar)
+    return results
+
+
+def _law_key(row: dict) -> str:
+    if row["law"] == "fixed":
+        return "fixed"
+    return "adaptive" if row["secondary_task"] else "adaptive-no-secondary"
+
+
+def _print_table(aggregates: dict, seeds: int) -> None:
+    table = Table(title=f"servo runs over {seeds} seeds (simulated time)")
+    for column in ("case / law", "runs", *(c[1] for c in MARKDOWN_COLUMNS)):
+        table.add_column(column)
+    for key, a in aggregates.items():
+        if a["runs"]:
+            table.add_row(key, str(a["runs"]), *(f(a[k]) for k, _, f in MARKDOWN_COLUMNS))
+    Console().print(table)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=20)
@@ -101,34 +167,23 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="worker processes")
     parser.add_argument("--laws", default=",".join(LAWS), help="comma-separated subset")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument(
+        "--from-json", type=Path, help="re-aggregate the runs of an earlier result, run nothing"
+    )
     args = parser.parse_args()
     from server.scenario import builtin_names
 
     cases = [(name, name, []) for name in builtin_names()] + list(EXTRA_CASES)
     laws = args.laws.split(",")
     baseline_seeds = args.seeds if args.baseline_seeds is None else args.baseline_seeds
-    figure_dir = args.out / "figures"
-    figure_dir.mkdir(parents=True, exist_ok=True)
-    tasks = [
-        (case, scenario, overrides, seed, law, str(figure_dir) if seed == 0 else None)
-        for case, scenario, overrides in cases
-        for law in laws
-        for seed in range(args.seeds if law == "adaptive" else baseline_seeds)
-    ]
-    results: list[dict] = []
-    console = Console(stderr=True)
-    with Progress(console=console) as progress, ProcessPoolExecutor(args.jobs) as pool:
-        bar = progress.add_task("servo runs", total=len(tasks))
-        futures = [pool.submit(_one, *task) for task in tasks]
-        for future in as_completed(futures):
-            results.append(future.result())
-            progress.advance(bar)
+    if args.from_json is not None:
+        earlier = json.loads(args.from_json.read_text())
+        results, seeds, machine = earlier["runs"], earlier["seeds"], earlier["machine"]
+    else:
+        results = _run_all(cases, laws, args.seeds, baseline_seeds, args.jobs, args.out)
+        seeds, machine = args.seeds, machine_info()
     for row in results:
-        row["law_key"] = (
-            "fixed"
-            if row["law"] == "fixed"
-            else ("adaptive" if row["secondary_task"] else "adaptive-no-secondary")
-        )
+        row["law_key"] = _law_key(row)
     aggregates = {
         f"{case}/{law}": _aggregate(
             [r for r in results if r["case"] == case and r["law_key"] == law]
@@ -136,50 +191,23 @@ def main() -> None:
         for case, _, _ in cases
         for law in laws
     }
-    table = Table(title=f"servo runs over {args.seeds} seeds (simulated time)")
-    for column in (
-        "case / law",
-        "success",
-        "t conv s",
-        "line s",
-        "pos err mm",
-        "view deg",
-        "hold rms mm",
-        "max v m/s",
-        "max w rad/s",
-        "stall s",
-        "switches",
-    ):
-        table.add_column(column)
-    for key, a in aggregates.items():
-        table.add_row(
-            key,
-            f"{a['success_rate']:.0%}",
-            _fmt(a["time_to_converge_s_median"]),
-            _fmt(a["straight_line_s"]),
-            _fmt(a["final_position_error_mm_median"], 1),
-            _fmt(a["final_view_angle_deg_median"], 1),
-            _fmt(a["hold_position_rms_mm_median"], 1),
-            _fmt(a["max_linear_speed_m_s"], 3),
-            _fmt(a["max_angular_speed_rad_s"], 3),
-            _fmt(a["max_deadband_stall_s"]),
-            str(a["identity_switches"]),
-        )
-    Console().print(table)
+    _print_table(aggregates, seeds)
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / "paper_experiments.json"
     out.write_text(
         json.dumps(
             {
-                "machine": machine_info(),
-                "seeds": args.seeds,
+                "machine": machine,
+                "seeds": seeds,
+                "baseline_seeds": baseline_seeds,
                 "aggregates": aggregates,
                 "runs": sorted(results, key=lambda r: (r["case"], r["law_key"], r["seed"])),
             },
             indent=1,
         )
     )
-    print(f"wrote {out}")
+    (args.out / "paper_experiments.md").write_text(markdown_table(aggregates))
+    print(f"wrote {out} and paper_experiments.md")
 
 
 if __name__ == "__main__":
