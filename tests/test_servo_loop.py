@@ -84,14 +84,17 @@ class SyntheticAppleCamera:
         return self.kinematics.camera_pose(self.arm.read_state().joints_rad)
 
 
-def _rig(kinematics, apple_offset_cam=(0.02, 0.015, 0.45)):
+def _rig(kinematics, apple_offset_cam=(0.02, 0.015, 0.45), loop_config=None, wrap_arm=None):
     clock = ManualClock()
     arm = SimulatedMico(kinematics, clock, start_joints_rad=START_JOINTS_RAD)
     T_base_cam = kinematics.camera_pose(START_JOINTS_RAD)
     apple = transform_points(T_base_cam, np.array(apple_offset_cam))
     camera = SyntheticAppleCamera(kinematics, arm, clock, apple)
     detector = DetectorConfig.for_camera(XTION_640x480.fx_px, 0.1, 1.0, apple_radius_m=RADIUS_M)
-    loop = ServoLoop(kinematics, arm, camera, clock, XTION_640x480, detector, LoopConfig())
+    commanded = arm if wrap_arm is None else wrap_arm(arm)
+    loop = ServoLoop(
+        kinematics, commanded, camera, clock, XTION_640x480, detector, loop_config or LoopConfig()
+    )
     normal = -T_base_cam[:3, 2]
     return loop, arm, camera, apple, normal
 
@@ -232,3 +235,73 @@ def test_headless_run_on_the_rendered_orchard(kinematics):
     assert summary["max_linear_speed_m_s"] <= 0.2
     assert summary["max_deadband_stall_s"] <= 0.5
     assert summary["time_to_converge_s"] <= 2 * summary["straight_line_s"]
+
+
+def test_joint_command_space_converges_too(kinematics):
+    loop, _, camera, apple, normal = _rig(kinematics, loop_config=LoopConfig(command_space="joint"))
+    loop.submit(StartJob(_job(normal)))
+    snapshot = _run(loop, 8.0, until={EngineState.CONVERGED, EngineState.FAILED})
+    assert snapshot.state is EngineState.CONVERGED, snapshot.reason
+    assert np.linalg.norm(camera.camera_pose()[:3, 3] - (apple + 0.2 * normal)) < 0.01
+
+
+class _FrozenArm:
+    """Wraps an arm whose reported state stops updating (a lost connection)."""
+
+    def __init__(self, arm):
+        self.arm = arm
+        self.frozen_state = None
+
+    def __getattr__(self, name):
+        return getattr(self.arm, name)
+
+    def read_state(self):
+        return self.frozen_state or self.arm.read_state()
+
+
+def test_stale_arm_state_stops_the_arm_and_fails_the_job(kinematics):
+    loop, arm, _, _, normal = _rig(kinematics, wrap_arm=_FrozenArm)
+    wrapped = loop.arm
+    loop.submit(StartJob(_job(normal)))
+    _run(loop, 1.0)
+    assert loop.state is EngineState.SERVOING
+    wrapped.frozen_state = arm.read_state()
+    snapshot = _run(loop, 0.5, until={EngineState.FAILED})
+    assert snapshot.state is EngineState.FAILED and "stale" in snapshot.reason
+    assert not snapshot.arm_connected
+    _run(loop, 0.4)
+    assert np.linalg.norm(arm.read_state().joint_velocities_rad_s) < 1e-3
+
+
+def test_run_cli_records_and_report_draws_the_figure(tmp_path, capsys):
+    import json
+
+    from server.cli import main
+
+    record = tmp_path / "run"
+    code = main(
+        ["run", "--scenario", "indoor", "--json", "--record", str(record), "--hold-s", "0.3"]
+    )
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["converged"]
+    for key in (
+        "converged",
+        "state",
+        "time_to_converge_s",
+        "final_error",
+        "final_position_error_mm",
+        "final_view_angle_deg",
+        "selected_correct_target",
+        "identity_switches",
+        "track_losses",
+        "frames",
+        "max_linear_speed_m_s",
+        "max_angular_speed_rad_s",
+        "wall_time_s",
+    ):
+        assert key in summary
+    assert (record / "figure.png").stat().st_size > 10_000
+    assert main(["report", str(record), "--out", str(tmp_path / "again.png")]) == 0
+    assert (tmp_path / "again.png").is_file()
+    assert main(["report", str(tmp_path)]) == 2
+    assert "not a run record" in capsys.readouterr().err
