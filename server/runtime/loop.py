@@ -617,7 +617,7 @@ class ServoLoop:
             apple_center_base_m=frozen(center_base),
             goal_position_base_m=frozen(goal),
             candidates=self._candidate_views(result),
-            selected_candidate=None,
+            selected_candidate=self._selected_view(result),
             roi_px=None
             if result is None or result.roi is None
             else (result.roi.x_px, result.roi.y_px, result.roi.radius_px),
@@ -640,6 +640,15 @@ class ServoLoop:
             CandidateView(i, c.x_px, c.y_px, c.r_px, c.score)
             for i, c in enumerate(result.candidates)
         )
+
+    @staticmethod
+    def _selected_view(result: TrackResult | None) -> CandidateView | None:
+        """The candidate the decision matrix chose (id -1 once it is no longer a candidate)."""
+        if result is None or result.selection is None:
+            return None
+        chosen = result.selection
+        index = next((i for i, c in enumerate(result.candidates) if c == chosen), -1)
+        return CandidateView(index, chosen.x_px, chosen.y_px, chosen.r_px, chosen.score)
 
     def _tick_record(self, now: float, arm_state: ArmState) -> TickRecord:
         output = self._last_output if self.state in ACTIVE_STATES else None
