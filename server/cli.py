@@ -248,6 +248,66 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    """The FastAPI server with the engine on the simulated (or real) arm and camera."""
+    import uvicorn
+
+    from server.api.app import ServerSettings, check_bind, create_app
+    from server.runtime.host import HostSettings
+    from server.scenario import resolve_path
+
+    resolve_path(args.scenario)
+    settings = ServerSettings(
+        host=args.host,
+        port=args.port,
+        data_dir=args.data_dir,
+        auth=not args.no_auth,
+        engine=HostSettings(
+            scenario=args.scenario, robot=args.robot, camera=args.camera, deadman_s=args.deadman_s
+        ),
+    )
+    try:
+        check_bind(settings)
+    except ValueError as error:
+        print(f"orchard-servo serve: {error}", file=sys.stderr)
+        return 2
+
+    def announce(app) -> None:
+        for role, token in app.state.new_tokens:
+            print(f"first start: {role} token (shown once): {token}", file=sys.stderr)
+        where = f"http://{args.host}:{args.port}"
+        print(f"orchard-servo: dashboard {where}/  API docs {where}/docs", file=sys.stderr)
+
+    app = create_app(settings, on_ready=announce)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    return 0
+
+
+def _cmd_token(args: argparse.Namespace) -> int:
+    """Create, revoke or list API tokens in the data directory's store."""
+    from server.store import Store
+
+    store = Store(args.data_dir)
+    try:
+        if args.token_command == "create":
+            token, info = store.create_token(args.role, args.label)
+            store.audit("cli", "admin", "token create", f"{info.token_id} {info.role}")
+            print(f"{info.token_id} {info.role}: {token}")
+        elif args.token_command == "revoke":
+            if not store.revoke_token(args.token_id):
+                print(f"orchard-servo token: no live token {args.token_id}", file=sys.stderr)
+                return 1
+            store.audit("cli", "admin", "token revoke", args.token_id)
+            print(f"revoked {args.token_id}")
+        else:
+            for info in store.tokens():
+                state = "revoked" if info.revoked else "live"
+                print(f"{info.token_id}  {info.role:9s} {state:8s} {info.label}")
+    finally:
+        store.close()
+    return 0
+
+
 def _with_progress(description: str, work, quiet: bool):
     """Run ``work(progress)`` with a rich progress bar on stderr (none when quiet)."""
     if quiet:
@@ -351,6 +411,33 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="a folder from run --record")
     report.add_argument("--out", type=Path, help="PNG to write (default RUN_DIR/figure.png)")
     report.set_defaults(handler=_cmd_report)
+
+    serve = sub.add_parser("serve", help="the dashboard and REST API on the simulated arm")
+    serve.add_argument("--host", default="127.0.0.1", help="bind address (default loopback)")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--robot", choices=("sim",), default="sim", help="arm driver")
+    serve.add_argument("--camera", choices=("sim",), default="sim", help="camera driver")
+    serve.add_argument("--scenario", default="outdoor-wind", help=SCENARIO_HELP)
+    serve.add_argument("--data-dir", type=Path, default=Path("data"), help="database and runs")
+    serve.add_argument(
+        "--deadman-s", type=float, default=0.5, help="lease heartbeat timeout that stops the arm"
+    )
+    serve.add_argument("--no-auth", action="store_true", help="no tokens (loopback only)")
+    serve.set_defaults(handler=_cmd_serve)
+
+    token = sub.add_parser("token", help="create, revoke or list API tokens")
+    token_sub = token.add_subparsers(dest="token_command", required=True, metavar="ACTION")
+    create = token_sub.add_parser("create", help="print a new token for a role")
+    create.add_argument(
+        "--role", choices=("observer", "operator", "planner", "admin"), required=True
+    )
+    create.add_argument("--label", default="", help="who or what the token is for")
+    revoke = token_sub.add_parser("revoke", help="revoke a token by id")
+    revoke.add_argument("token_id", metavar="TOKEN_ID")
+    token_sub.add_parser("list", help="list the tokens (ids and roles)")
+    for parser_ in (create, revoke, token_sub.choices["list"]):
+        parser_.add_argument("--data-dir", type=Path, default=Path("data"))
+    token.set_defaults(handler=_cmd_token)
 
     bench = sub.add_parser("bench", help="run a benchmark")
     bench_sub = bench.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")

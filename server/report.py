@@ -102,10 +102,11 @@ def draw_report(directory: Path, out: Path | None = None) -> Path:
     for axis in (error_axis, velocity_axis):
         if converged is not None:
             axis.axvline(converged, color="grey", linestyle=":")
-    figure.suptitle(
-        f"{summary['scenario']} (seed {summary['seed']}): {summary['state']}, "
-        f"final position error {summary['final_position_error_mm']:.1f} mm"
-    )
+    title = f"{summary.get('scenario', 'run')} (seed {summary.get('seed', '-')}): "
+    title += str(summary.get("state", ""))
+    if summary.get("final_position_error_mm") is not None:
+        title += f", final position error {summary['final_position_error_mm']:.1f} mm"
+    figure.suptitle(title)
     out = out or directory / "figure.png"
     figure.savefig(out, dpi=90)
     plt.close(figure)

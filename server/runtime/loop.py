@@ -97,6 +97,8 @@ class LoopConfig:
     """An arm state older than this stops the arm."""
     lost_timeout_s: float = 2.0
     """Target not tracked (or features stale) this long while servoing fails the job."""
+    idle_view_distance_m: float = 0.5
+    """Expected apple distance (m) for the tracker that runs before any job."""
     view_move_max_deg_s: float = 20.0
     view_reached_deg: float = 0.5
     dls_damping: float = 0.02
@@ -200,6 +202,7 @@ class ServoLoop:
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self._stop_requested = threading.Event()
         self._stop_reason = ""
+        self._stop_state = EngineState.ABORTED
         self._vision_lock = threading.Lock()
         self._pending_vision: list[Callable[[AppleTracker], None]] = []
         self._pending_results: list[tuple[float, TrackResult, Frame]] = []
@@ -210,6 +213,8 @@ class ServoLoop:
         """The latest result with features and when it became visible: servoing coasts on it
         through a few untracked frames (``stale_frames``), then stops the arm."""
         self.tracker: AppleTracker | None = None
+        """Runs from the start, so the operator sees candidates and the automatic choice (and
+        can pick another) before a job starts."""
         self.state = EngineState.IDLE
         self.reason = "no job"
         self._job: _Job | None = None
@@ -219,6 +224,9 @@ class ServoLoop:
         self._last_v_cam = np.zeros(6)
         self._last_v_base = np.zeros(6)
         self._jobs_done: dict[str, EngineState] = {}
+        self.tracker = self._new_tracker(
+            self.config.controller.apple_diameter_m, self.config.idle_view_distance_m, False
+        )
         self._log("INFO", "loop ready")
 
     # ----- thread-safe entry points -------------------------------------------------------
@@ -227,9 +235,12 @@ class ServoLoop:
         """Queue a command for the next control tick (any thread)."""
         self._commands.put(command)
 
-    def stop(self, reason: str = "STOP") -> None:
-        """Stop the arm at the next tick from any state (any thread; bypasses the queue)."""
+    def stop(self, reason: str = "STOP", fail: bool = False) -> None:
+        """Stop the arm at the next tick from any state (any thread; bypasses the queue).
+
+        The job ends ABORTED, or FAILED with ``fail`` (a safety stop such as the deadman)."""
         self._stop_reason = reason
+        self._stop_state = EngineState.FAILED if fail else EngineState.ABORTED
         self._stop_requested.set()
 
     @property
@@ -260,10 +271,7 @@ class ServoLoop:
         with self._vision_lock:
             actions, self._pending_vision = self._pending_vision, []
             tracker = self.tracker
-        if tracker is None:
-            if frame is not None:
-                self._deliver(frame, None, stepped)
-            return None
+        assert tracker is not None
         for action in actions:
             action(tracker)
         if frame is None:
@@ -278,7 +286,7 @@ class ServoLoop:
             self.on_frame(frame, result)
         return result
 
-    def _deliver(self, frame: Frame, result: TrackResult | None, stepped: bool) -> None:
+    def _deliver(self, frame: Frame, result: TrackResult, stepped: bool) -> None:
         visible_s = frame.stamp_s + self.config.vision_latency_s if stepped else self.clock.now()
         with self._vision_lock:
             self._pending_results.append((visible_s, result, frame))
@@ -289,10 +297,9 @@ class ServoLoop:
             self._pending_results = [i for i in self._pending_results if i[0] > now_s + 1e-9]
         for visible_s, result, frame in due:
             self._result_frame = frame
-            if result is not None:
-                self._result = result
-                if result.tracked:
-                    self._tracked, self._tracked_visible_s = result, visible_s
+            self._result = result
+            if result.tracked:
+                self._tracked, self._tracked_visible_s = result, visible_s
 
     def _vision(self, action: Callable[[AppleTracker], None]) -> None:
         with self._vision_lock:
@@ -309,7 +316,7 @@ class ServoLoop:
         v_cam = np.zeros(6)
         if self._stop_requested.is_set():
             self._stop_requested.clear()
-            self._halt(now, EngineState.ABORTED, self._stop_reason or "STOP")
+            self._halt(now, self._stop_state, self._stop_reason or "STOP")
         elif arm_state is not None and self.state in ACTIVE_STATES:
             v_cam = self._run_state(now, arm_state)
         if self.state in ACTIVE_STATES and self.state is not EngineState.MOVING_TO_VIEW:
@@ -406,23 +413,38 @@ class ServoLoop:
         self._job.view_joints_rad = result.joints_rad
         self._set_state(now, EngineState.MOVING_TO_VIEW, "moving to the initial view pose")
 
+    def _new_tracker(
+        self, diameter_m: float, distance_m: float, require_confirmation: bool
+    ) -> AppleTracker:
+        expected_r = self.intrinsics.fx_px * diameter_m / 2 / distance_m
+        config = replace(self.config.tracker, require_confirmation=require_confirmation)
+        return AppleTracker(self.intrinsics, self.detector_config, expected_r, config)
+
     def _begin_acquiring(self, now: float, expected_distance_m: float) -> None:
+        """Track the job's apple: the one the idle tracker already follows (what the operator
+        saw selected) when the job names no target, else a fresh search for the named one."""
         assert self._job is not None
         spec = self._job.spec
-        expected_r = self.intrinsics.fx_px * spec.apple_diameter_m / 2 / expected_distance_m
-        tracker_config = replace(
-            self.config.tracker, require_confirmation=spec.require_confirmation
+        explicit = (
+            spec.target_point_px is not None
+            or self._job.candidate is not None
+            or spec.apple_model is not None
+            or spec.require_confirmation
         )
-        tracker = AppleTracker(self.intrinsics, self.detector_config, expected_r, tracker_config)
-        if spec.target_point_px is not None:
-            tracker.restart(*spec.target_point_px)
-        if self._job.candidate is not None:
-            tracker.select_candidate(self._job.candidate)
-        with self._vision_lock:
-            self.tracker = tracker
-            self._pending_results = []
-        self._result = None
-        self._tracked = self._tracked_visible_s = None
+        current = self.tracker
+        if explicit or current is None or current.state is not TrackerState.TRACKING:
+            tracker = self._new_tracker(
+                spec.apple_diameter_m, expected_distance_m, spec.require_confirmation
+            )
+            if spec.target_point_px is not None:
+                tracker.restart(*spec.target_point_px)
+            if self._job.candidate is not None:
+                tracker.select_candidate(self._job.candidate)
+            with self._vision_lock:
+                self.tracker = tracker
+                self._pending_results = []
+            self._result = None
+            self._tracked = self._tracked_visible_s = None
         self._set_state(now, EngineState.ACQUIRING, "looking for the target apple")
 
     def _run_state(self, now: float, arm_state: ArmState) -> np.ndarray:

@@ -1,0 +1,535 @@
+"""The engine host of the live server: the drivers, the loop in its real-time threads, jobs,
+the run recorder, the log forwarder and the deadman, behind a small thread-safe interface.
+
+The API talks only to this object: it reads snapshots and frames, and sends commands (which
+the loop applies at its next tick). A monitor thread at 50 Hz turns the loop's states into job
+states and run records in the store, forwards the loop's log lines to the store, and stops the
+arm when the control lease holder's heartbeat goes missing while the arm moves.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from server.clock import WallClock
+from server.engine.controller import ControllerConfig
+from server.engine.kinematics import MicoKinematics
+from server.engine.planning import AppleModel
+from server.engine.tracker import TrackerConfig, TrackResult
+from server.hardware.mico_description import urdf_xml
+from server.hardware.protocols import Frame
+from server.hardware.simulation import build_rig
+from server.runtime.lease import LeaseManager
+from server.runtime.loop import (
+    CancelJob,
+    Confirm,
+    JobSpec,
+    LoopConfig,
+    PickPoint,
+    RealtimeRunner,
+    SelectCandidate,
+    ServoLoop,
+    StartJob,
+    TickRecord,
+)
+from server.runtime.snapshot import ACTIVE_STATES, EngineState, Snapshot
+from server.scenario import load_world
+from server.store import Store
+from server.track_run import detector_config_for
+
+MOVING_STATES = frozenset({EngineState.MOVING_TO_VIEW, EngineState.SERVOING, EngineState.CONVERGED})
+"""States in which the arm moves on the lease holder's behalf (the deadman applies)."""
+
+JPEG_QUALITY = 80
+RECORD_TICK_EVERY = 4
+"""The recorder keeps every 4th control tick (25 Hz)."""
+RECORD_FRAME_EVERY = 6
+"""and every 6th camera frame (5 frames/s) as JPEG for replay."""
+
+
+class ConflictError(Exception):
+    """The request conflicts with the engine's state (HTTP 409)."""
+
+
+@dataclass(frozen=True)
+class HostSettings:
+    """How the live engine is assembled."""
+
+    scenario: str = "outdoor-wind"
+    robot: str = "sim"
+    camera: str = "sim"
+    deadman_s: float = 0.5
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    """A camera frame as JPEG with its capture time and number."""
+
+    seq: int
+    stamp_s: float
+    jpeg: bytes
+
+
+class _RunRecorder:
+    """Collects one job's ticks and frames from the loop threads; writes them at the end."""
+
+    def __init__(self, run_id: str, job_id: str, directory: Path) -> None:
+        self.run_id, self.job_id, self.directory = run_id, job_id, directory
+        self.started = time.time()
+        self.ticks: list[TickRecord] = []
+        self.replay: list[dict] = []
+        self.key_frames: dict[str, dict] = {}
+        self._tick_count = itertools.count()
+        self._frame_count = itertools.count()
+        self._lock = threading.Lock()
+        directory.mkdir(parents=True, exist_ok=True)
+
+    def on_tick(self, tick: TickRecord) -> None:
+        if next(self._tick_count) % RECORD_TICK_EVERY == 0:
+            with self._lock:
+                self.ticks.append(tick)
+
+    def on_frame(self, frame: Frame, result: TrackResult, desired_px: np.ndarray | None) -> None:
+        count = next(self._frame_count)
+        observed = None if not result.tracked else [float(v) for v in result.features_px]
+        entry = {
+            "seq": frame.seq,
+            "t_s": frame.stamp_s,
+            "observed_px": observed,
+            "desired_px": None if desired_px is None else [float(v) for v in desired_px],
+            "tracker_state": result.state.value,
+        }
+        keep = count % RECORD_FRAME_EVERY == 0
+        first_tracked = observed is not None and "initial" not in self.key_frames
+        if not (keep or first_tracked):
+            with self._lock:
+                self._last = (frame, entry)
+            return
+        name = f"frame_{frame.seq:06d}.jpg"
+        cv2.imwrite(str(self.directory / name), frame.image_bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])
+        with self._lock:
+            self._last = (frame, entry)
+            if keep:
+                self.replay.append({**entry, "file": name})
+            if first_tracked:
+                self.key_frames["initial"] = {**entry, "file": name, "label": "initial"}
+
+    def mark(self, label: str) -> None:
+        """Keep the latest frame as a key frame (e.g. "converged", "final")."""
+        with self._lock:
+            last = getattr(self, "_last", None)
+        if last is None or label in self.key_frames:
+            return
+        frame, entry = last
+        name = f"frame_{label}.png"
+        cv2.imwrite(str(self.directory / name), frame.image_bgr)
+        self.key_frames[label] = {**entry, "file": name, "label": label}
+
+    def finish(self, summary: dict) -> None:
+        """Write series.json, frames.json, replay.json and summary.json."""
+        with self._lock:
+            ticks = list(self.ticks)
+            replay = list(self.replay)
+        series = {
+            "t_s": [t.t_s for t in ticks],
+            "state": [t.state.value for t in ticks],
+            "features": [_listed(t.features) for t in ticks],
+            "desired": [_listed(t.desired) for t in ticks],
+            "error": [_listed(t.error) for t in ticks],
+            "error_norm": [t.error_norm for t in ticks],
+            "v_cam": [t.v_cam.tolist() for t in ticks],
+            "v_base": [t.v_base.tolist() for t in ticks],
+            "q": [t.joints_rad.tolist() for t in ticks],
+            "lifted": [t.lifted for t in ticks],
+        }
+        (self.directory / "series.json").write_text(
+            json.dumps({"format": "orchard-servo-run/1", "series": series})
+        )
+        frames = [
+            {
+                "label": key["label"],
+                "t_s": key["t_s"],
+                "file": key["file"],
+                "observed_px": key["observed_px"],
+                "desired_px": key["desired_px"],
+            }
+            for key in self.key_frames.values()
+        ]
+        (self.directory / "frames.json").write_text(json.dumps(frames, indent=1))
+        (self.directory / "replay.json").write_text(json.dumps(replay))
+        (self.directory / "summary.json").write_text(json.dumps(summary, indent=1))
+
+
+def _listed(array: np.ndarray | None) -> list | None:
+    return None if array is None else [float(v) for v in array]
+
+
+def job_state_of(engine_state: EngineState) -> tuple[str, str]:
+    """The planner-facing (state, phase) of an engine state."""
+    if engine_state is EngineState.CONVERGED:
+        return "succeeded", "holding"
+    if engine_state is EngineState.ABORTED:
+        return "canceled", "stopped"
+    if engine_state is EngineState.FAILED:
+        return "failed", "stopped"
+    return "running", engine_state.value.lower()
+
+
+class EngineHost:
+    """The live engine: start, command, read, close."""
+
+    def __init__(self, settings: HostSettings, store: Store) -> None:
+        if settings.robot != "sim" or settings.camera != "sim":
+            raise ValueError(
+                "only the simulated arm and camera are available in this build "
+                "(--robot sim --camera sim); the kinova-ros driver is on the roadmap"
+            )
+        self.settings = settings
+        self.store = store
+        self.lease = LeaseManager(deadman_s=settings.deadman_s)
+        self.kinematics = MicoKinematics(urdf_xml())
+        self.world = load_world(settings.scenario, self.kinematics)
+        self.clock = WallClock()
+        self.rig = build_rig(self.world, self.kinematics, self.clock)
+        self.loop = ServoLoop(
+            self.rig.kinematics,
+            self.rig.arm,
+            self.rig.camera,
+            self.clock,
+            self.world.intrinsics,
+            detector_config_for(self.world),
+            LoopConfig(
+                controller=settings.controller,
+                tracker=TrackerConfig(seed=self.world.scenario.seed),
+                camera_fps=self.world.scenario.camera.fps,
+            ),
+        )
+        self.loop.on_tick = self._on_tick
+        self.loop.on_frame = self._on_frame
+        self.runner = RealtimeRunner(self.loop)
+        self.started_wall = time.time()
+        self._lock = threading.Lock()
+        self._frame: Frame | None = None
+        self._encoded: EncodedFrame | None = None
+        self._frame_event = threading.Condition()
+        self._recorder: _RunRecorder | None = None
+        self._job_id: str | None = None
+        self._last_state: EngineState | None = None
+        self._log_seq = 0
+        self._monitor_running = threading.Event()
+        self._monitor: threading.Thread | None = None
+        self.events: list[dict] = []
+        self._event_seq = itertools.count(1)
+
+    # ----- lifecycle ----------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Mark interrupted jobs failed, then start the loop and the monitor."""
+        reason = "server stopped while the job ran"
+        self.store.fail_interrupted_jobs(reason)
+        self.store.fail_interrupted_runs(reason)
+        self.runner.start()
+        self._monitor_running.set()
+        self._monitor = threading.Thread(target=self._monitor_loop, name="monitor", daemon=True)
+        self._monitor.start()
+
+    def close(self) -> None:
+        """Stop the arm and the threads; finish the active job and run; flush the logs."""
+        self.loop.stop("server shutting down")
+        time.sleep(0.05)
+        self.runner.close()
+        self._monitor_running.clear()
+        if self._monitor is not None:
+            self._monitor.join(timeout=2.0)
+        self._observe_state()
+        self._forward_logs()
+
+    # ----- reads --------------------------------------------------------------------------
+
+    def snapshot(self) -> Snapshot | None:
+        """The latest snapshot."""
+        return self.loop.publisher.latest()
+
+    def latest_frame(self) -> EncodedFrame | None:
+        """The newest camera frame as JPEG (encoded once, shared by every viewer)."""
+        with self._lock:
+            frame, encoded = self._frame, self._encoded
+        if frame is None:
+            return None
+        if encoded is not None and encoded.seq == frame.seq:
+            return encoded
+        ok, data = cv2.imencode(".jpg", frame.image_bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        if not ok:
+            return None
+        encoded = EncodedFrame(frame.seq, frame.stamp_s, data.tobytes())
+        with self._lock:
+            if self._encoded is None or self._encoded.seq < encoded.seq:
+                self._encoded = encoded
+        return encoded
+
+    def wait_frame(self, after_seq: int, timeout_s: float) -> EncodedFrame | None:
+        """Block until a frame newer than after_seq exists (or the timeout); the newest."""
+        with self._frame_event:
+            self._frame_event.wait_for(
+                lambda: self._frame is not None and self._frame.seq > after_seq, timeout_s
+            )
+        encoded = self.latest_frame()
+        return encoded if encoded is not None and encoded.seq > after_seq else None
+
+    def frame_age_s(self) -> float | None:
+        """Seconds since the last camera frame was captured."""
+        with self._lock:
+            frame = self._frame
+        return None if frame is None else max(0.0, self.clock.now() - frame.stamp_s)
+
+    def events_since(self, seq: int) -> list[dict]:
+        """Job and state events with a sequence number above seq."""
+        with self._lock:
+            return [e for e in self.events if e["seq"] > seq]
+
+    # ----- commands -----------------------------------------------------------------------
+
+    def stop(self, reason: str) -> None:
+        """STOP: the arm halts at the next control tick."""
+        self.loop.stop(reason)
+
+    def start_job(self, request: dict, owner: str, idempotency_key: str | None) -> dict:
+        """Start a servo job (request as the API's JobRequest dict); the stored job."""
+        if idempotency_key:
+            existing = self.store.job_by_idempotency_key(idempotency_key)
+            if existing is not None:
+                return existing
+        snapshot = self.snapshot()
+        state = snapshot.state if snapshot is not None else EngineState.IDLE
+        if state in ACTIVE_STATES and state is not EngineState.CONVERGED:
+            raise ConflictError(f"job {snapshot.job_id} is running ({state.value})")
+        spec = self._job_spec(request, snapshot)
+        now = time.time()
+        job = {
+            "id": spec.job_id,
+            "spec": request,
+            "state": "queued",
+            "phase": "queued",
+            "reason": "waiting for the next control tick",
+            "created": now,
+            "owner": owner,
+            "idempotency_key": idempotency_key,
+        }
+        self.store.insert_job(job)
+        if state is EngineState.CONVERGED:
+            self.loop.submit(CancelJob(f"superseded by job {spec.job_id}"))
+        self.loop.submit(StartJob(spec))
+        return self.store.job(spec.job_id) or job
+
+    def cancel_job(self, job_id: str) -> dict:
+        """Cancel a job; ConflictError if it is not the active one."""
+        job = self.store.job(job_id)
+        if job is None:
+            raise KeyError(job_id)
+        if job["state"] not in ("queued", "running", "succeeded") or self._job_id != job_id:
+            raise ConflictError(f"job {job_id} is {job['state']}, not active")
+        self.loop.submit(CancelJob("cancelled by request"))
+        return job
+
+    def select_candidate(self, candidate_id: int) -> None:
+        """The operator chose a candidate of the latest snapshot."""
+        snapshot = self.snapshot()
+        ids = {c.candidate_id for c in snapshot.candidates} if snapshot is not None else set()
+        if candidate_id not in ids:
+            raise KeyError(f"no candidate {candidate_id} in the latest frame")
+        self.loop.submit(SelectCandidate(candidate_id))
+
+    def pick(self, u_px: float, v_px: float) -> None:
+        """The operator tapped the image."""
+        intrinsics = self.world.intrinsics
+        if not (0 <= u_px < intrinsics.width_px and 0 <= v_px < intrinsics.height_px):
+            raise ValueError(f"point ({u_px}, {v_px}) px is outside the image")
+        self.loop.submit(PickPoint(u_px, v_px))
+
+    def confirm(self) -> None:
+        """Confirm the automatic selection; ConflictError if nothing awaits confirmation."""
+        snapshot = self.snapshot()
+        if snapshot is None or snapshot.state is not EngineState.AWAITING_CONFIRMATION:
+            raise ConflictError("no selection is waiting for confirmation")
+        self.loop.submit(Confirm())
+
+    def _job_spec(self, request: dict, snapshot: Snapshot | None) -> JobSpec:
+        target = request.get("target") or {}
+        model = None
+        if target.get("apple_model") is not None:
+            m = target["apple_model"]
+            model = AppleModel(
+                np.asarray(m["center_base_m"], dtype=float),
+                float(m["radius_m"]),
+                np.asarray(m["inspect_point_base_m"], dtype=float),
+            )
+        candidate_id = target.get("candidate_id")
+        if candidate_id is not None:
+            ids = {c.candidate_id for c in snapshot.candidates} if snapshot else set()
+            if candidate_id not in ids:
+                raise KeyError(f"no candidate {candidate_id} in the latest frame")
+        point = target.get("point_px")
+        diameter = request.get("apple_diameter_m") or (
+            2 * model.radius_m if model is not None else 2 * self.world.target.radius_m
+        )
+        return JobSpec(
+            job_id=uuid.uuid4().hex[:12],
+            inspection_distance_m=request.get("inspection_distance_m", 0.2),
+            apple_diameter_m=diameter,
+            target_point_px=None if point is None else (float(point[0]), float(point[1])),
+            candidate_id=candidate_id,
+            apple_model=model,
+            view_distance_m=request.get("view_distance_m", 0.5),
+            inspection_normal_base=None if model is not None else self._default_normal(),
+            require_confirmation=bool(request.get("require_confirmation", False)),
+            timeout_s=request.get("timeout_s", 60.0),
+        )
+
+    def _default_normal(self) -> np.ndarray:
+        """Without a model, inspect the side the camera sees now: the normal toward it."""
+        snapshot = self.snapshot()
+        if snapshot is None or not np.all(np.isfinite(snapshot.T_base_cam)):
+            return np.asarray(self.world.inspection_direction)
+        return -np.asarray(snapshot.T_base_cam)[:3, 2]
+
+    # ----- loop callbacks (loop threads) --------------------------------------------------
+
+    def _on_tick(self, tick: TickRecord) -> None:
+        recorder = self._recorder
+        if recorder is not None:
+            recorder.on_tick(tick)
+
+    def _on_frame(self, frame: Frame, result: TrackResult) -> None:
+        with self._lock:
+            self._frame = frame
+        with self._frame_event:
+            self._frame_event.notify_all()
+        recorder = self._recorder
+        if recorder is not None:
+            snapshot = self.snapshot()
+            desired = None if snapshot is None else snapshot.desired_features_px
+            recorder.on_frame(frame, result, desired)
+
+    # ----- monitor ------------------------------------------------------------------------
+
+    def _monitor_loop(self) -> None:
+        last_logs = 0.0
+        while self._monitor_running.is_set():
+            try:
+                self._check_deadman()
+                self._observe_state()
+                if time.monotonic() - last_logs > 0.2:
+                    self._forward_logs()
+                    last_logs = time.monotonic()
+            except Exception as error:  # the monitor must keep the arm safe whatever happens
+                self.loop.stop(f"monitor error: {error}")
+            time.sleep(0.02)
+
+    def _check_deadman(self) -> None:
+        snapshot = self.snapshot()
+        if snapshot is None or snapshot.state not in MOVING_STATES:
+            return
+        holder = self.lease.heartbeat_missing()
+        if holder is not None:
+            self.loop.stop(
+                f"deadman: no heartbeat from the lease holder {holder.label} for more than "
+                f"{self.lease.deadman_s:.1f} s",
+                fail=True,
+            )
+            self.store.audit(holder.label, holder.role, "deadman", "arm stopped, job failed")
+
+    def _observe_state(self) -> None:
+        snapshot = self.snapshot()
+        if snapshot is None:
+            return
+        job_changed = snapshot.job_id is not None and snapshot.job_id != self._job_id
+        if job_changed:
+            self._begin_run(snapshot)
+        if snapshot.state is not self._last_state or job_changed:
+            self._on_state(snapshot)
+            self._last_state = snapshot.state
+
+    def _begin_run(self, snapshot: Snapshot) -> None:
+        if self._recorder is not None:
+            self._end_run(self._last_state or EngineState.ABORTED, "superseded")
+        self._job_id = snapshot.job_id
+        run_id = uuid.uuid4().hex[:12]
+        directory = self.store.runs_dir / run_id
+        self._recorder = _RunRecorder(run_id, snapshot.job_id, directory)
+        self.store.insert_run(run_id, snapshot.job_id, time.time(), directory)
+        self.store.update_job(snapshot.job_id, run_id=run_id, started=time.time())
+
+    def _on_state(self, snapshot: Snapshot) -> None:
+        state, phase = job_state_of(snapshot.state)
+        self._event("state", {"state": snapshot.state.value, "reason": snapshot.reason})
+        if self._job_id is None or snapshot.job_id != self._job_id:
+            return
+        fields = {"state": state, "phase": phase, "reason": snapshot.reason}
+        if snapshot.state in (EngineState.ABORTED, EngineState.FAILED):
+            fields["ended"] = time.time()
+        self.store.update_job(self._job_id, **fields)
+        self._event("job", {"job_id": self._job_id, **fields})
+        if snapshot.state is EngineState.CONVERGED and self._recorder is not None:
+            self._recorder.mark("converged")
+        if snapshot.state in (EngineState.ABORTED, EngineState.FAILED):
+            self._end_run(snapshot.state, snapshot.reason)
+
+    def _end_run(self, state: EngineState, reason: str) -> None:
+        recorder, self._recorder = self._recorder, None
+        if recorder is None:
+            return
+        recorder.mark("final")
+        summary = self._summary(recorder, state, reason)
+        recorder.finish(summary)
+        self.store.finish_run(recorder.run_id, state.value, summary)
+        try:
+            from server.report import draw_report
+
+            draw_report(recorder.directory)
+        except (OSError, ValueError, KeyError) as error:
+            self.loop.publisher.log(self.clock.now(), "WARNING", f"no figure: {error}", "", None)
+
+    def _summary(self, recorder: _RunRecorder, state: EngineState, reason: str) -> dict:
+        ticks = recorder.ticks
+        errors = [t.error_norm for t in ticks if t.error_norm is not None]
+        converged = [t.t_s for t in ticks if t.state is EngineState.CONVERGED]
+        start = ticks[0].t_s if ticks else 0.0
+        return {
+            "run_id": recorder.run_id,
+            "job_id": recorder.job_id,
+            "scenario": self.world.scenario.name,
+            "seed": self.world.scenario.seed,
+            "state": state.value,
+            "reason": reason,
+            "converged": bool(converged),
+            "time_to_converge_s": (converged[0] - start) if converged else None,
+            "final_error": errors[-1] if errors else None,
+            "ticks_recorded": len(ticks),
+            "frames_recorded": len(recorder.replay),
+            "duration_s": (ticks[-1].t_s - start) if ticks else 0.0,
+        }
+
+    def _event(self, kind: str, body: dict) -> None:
+        with self._lock:
+            self.events.append({"seq": next(self._event_seq), "type": kind, **body})
+            del self.events[:-500]
+
+    def _forward_logs(self) -> None:
+        entries = self.loop.publisher.log_entries(self._log_seq)
+        if not entries:
+            return
+        self._log_seq = entries[-1].seq
+        offset = time.time() - self.clock.now()
+        self.store.add_logs(
+            [(e.t_s + offset, e.t_s, e.level, e.message, e.state, e.job_id) for e in entries]
+        )
