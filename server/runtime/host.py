@@ -475,7 +475,12 @@ class EngineHost:
         if self._job_id is None or snapshot.job_id != self._job_id:
             return
         fields = {"state": state, "phase": phase, "reason": snapshot.reason}
-        if snapshot.state in (EngineState.ABORTED, EngineState.FAILED):
+        stored = self.store.job(self._job_id)
+        ended = snapshot.state in (EngineState.ABORTED, EngineState.FAILED)
+        if ended and stored is not None and stored["state"] == "succeeded":
+            # the inspection pose was reached: ending the hold does not undo that
+            fields = {"state": "succeeded", "phase": "released", "reason": snapshot.reason}
+        if ended:
             fields["ended"] = time.time()
         self.store.update_job(self._job_id, **fields)
         self._event("job", {"job_id": self._job_id, **fields})
@@ -491,13 +496,15 @@ class EngineHost:
         recorder.mark("final")
         summary = self._summary(recorder, state, reason)
         recorder.finish(summary)
-        self.store.finish_run(recorder.run_id, state.value, summary)
         try:
             from server.report import draw_report
 
             draw_report(recorder.directory)
-        except (OSError, ValueError, KeyError) as error:
-            self.loop.publisher.log(self.clock.now(), "WARNING", f"no figure: {error}", "", None)
+        except Exception as error:  # a figure must never cost the record
+            self.loop.publisher.log(
+                self.clock.now(), "WARNING", f"run {recorder.run_id}: no figure: {error}", "", None
+            )
+        self.store.finish_run(recorder.run_id, state.value, summary)
 
     def _summary(self, recorder: _RunRecorder, state: EngineState, reason: str) -> dict:
         ticks = recorder.ticks

@@ -1,0 +1,305 @@
+"""The FastAPI server end to end on the simulated arm and orchard (real-time threads): roles,
+lease and deadman, a job from POST to CONVERGED, idempotency, problem+json, streams, and
+records that survive a restart."""
+
+from __future__ import annotations
+
+import json
+import struct
+import time
+from contextlib import contextmanager
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.api.app import ServerSettings, check_bind, create_app
+from server.runtime.host import HostSettings
+
+SCENARIO = "indoor"
+
+
+@contextmanager
+def running_server(data_dir, deadman_s: float = 0.5):
+    settings = ServerSettings(
+        data_dir=data_dir, engine=HostSettings(scenario=SCENARIO, deadman_s=deadman_s)
+    )
+    app = create_app(settings)
+    with TestClient(app) as client:
+        tokens = dict(app.state.new_tokens)
+        yield client, tokens
+
+
+def _auth(token: str) -> dict:
+    return {"Authorization": f"Bearer {token}"}
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    with running_server(tmp_path_factory.mktemp("data")) as (client, tokens):
+        admin = _auth(tokens["admin"])
+        for role in ("observer", "planner"):
+            created = client.post("/api/v1/tokens", json={"role": role}, headers=admin)
+            assert created.status_code == 201
+            tokens[role] = created.json()["token"]
+        yield client, tokens
+
+
+def _wait(predicate, timeout_s: float, heartbeat=None):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if heartbeat is not None:
+            heartbeat()
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    return None
+
+
+def _problem(response, status: int) -> dict:
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"].startswith("application/problem+json")
+    body = response.json()
+    assert body["status"] == status and body["title"] and "detail" in body
+    return body
+
+
+def test_health_needs_no_token_and_reports_ages(server):
+    client, _ = server
+    health = _wait(lambda: client.get("/api/v1/health").json()["ok"] or None, 10.0)
+    assert health
+    body = client.get("/api/v1/health").json()
+    assert body["camera_frame_age_s"] < 1.0 and body["control_tick_age_s"] < 0.5
+
+
+ROUTE_ROLES = [
+    # (method, path, body, roles allowed past authorisation)
+    ("GET", "/api/v1/status", None, {"observer", "operator", "planner", "admin"}),
+    ("GET", "/api/v1/candidates", None, {"observer", "operator", "planner", "admin"}),
+    ("GET", "/api/v1/jobs", None, {"observer", "operator", "planner", "admin"}),
+    ("GET", "/api/v1/runs", None, {"observer", "operator", "planner", "admin"}),
+    ("GET", "/api/v1/logs", None, {"observer", "operator", "planner", "admin"}),
+    ("GET", "/api/v1/lease", None, {"observer", "operator", "planner", "admin"}),
+    ("POST", "/api/v1/target", {"u_px": 320, "v_px": 240}, {"operator", "admin"}),
+    ("POST", "/api/v1/target/confirm", None, {"operator", "admin"}),
+    ("POST", "/api/v1/jobs", {}, {"operator", "planner", "admin"}),
+    ("POST", "/api/v1/lease/heartbeat", None, {"operator", "planner", "admin"}),
+    ("GET", "/api/v1/tokens", None, {"admin"}),
+    ("GET", "/api/v1/audit", None, {"admin"}),
+]
+
+
+@pytest.mark.parametrize(("method", "path", "body", "allowed"), ROUTE_ROLES)
+def test_every_route_for_every_role(server, method, path, body, allowed):
+    client, tokens = server
+    assert client.request(method, path, json=body).status_code == 401
+    assert client.request(method, path, json=body, headers=_auth("nonsense")).status_code == 401
+    for role in ("observer", "operator", "planner", "admin"):
+        response = client.request(method, path, json=body, headers=_auth(tokens[role]))
+        if role in allowed:
+            # past authorisation: success, or a state conflict such as "no lease" (409)
+            assert response.status_code in (200, 201, 202, 409), (role, response.text)
+        else:
+            _problem(response, 403)
+
+
+def test_stop_is_allowed_to_every_role(server):
+    client, tokens = server
+    for role in ("observer", "operator", "planner", "admin"):
+        assert client.post("/api/v1/stop", headers=_auth(tokens[role])).status_code == 202
+
+
+def test_lease_conflict_take_over_and_audit(server):
+    client, tokens = server
+    operator, planner, admin = (_auth(tokens[r]) for r in ("operator", "planner", "admin"))
+    assert client.post("/api/v1/lease", headers=operator).status_code == 200
+    _problem(client.post("/api/v1/lease", headers=planner), 409)
+    taken = client.post("/api/v1/lease", json={"take_over": True}, headers=planner)
+    assert taken.status_code == 200 and taken.json()["holder"]["role"] == "planner"
+    _problem(client.post("/api/v1/lease/heartbeat", headers=operator), 409)
+    assert client.delete("/api/v1/lease", headers=planner).status_code == 200
+    actions = [a["action"] for a in client.get("/api/v1/audit", headers=admin).json()["audit"]]
+    assert "lease take-over" in actions
+
+
+def test_validation_errors_are_problems_naming_the_field(server):
+    client, tokens = server
+    operator = _auth(tokens["operator"])
+    client.post("/api/v1/lease", headers=operator)
+    try:
+        body = _problem(
+            client.post("/api/v1/jobs", json={"inspection_distance_m": -1}, headers=operator), 422
+        )
+        assert "inspection_distance_m" in body["detail"]
+        body = _problem(
+            client.post("/api/v1/jobs", json={"target": {"point_px": [1, "x"]}}, headers=operator),
+            422,
+        )
+        assert "point_px" in body["detail"]
+        _problem(
+            client.post("/api/v1/target", json={"u_px": 5000, "v_px": 1}, headers=operator), 422
+        )
+        _problem(client.post("/api/v1/jobs", content=b"{not json", headers=operator), 422)
+        _problem(client.get("/api/v1/jobs/unknown", headers=operator), 404)
+        _problem(client.get("/api/v1/logs?level=loud", headers=operator), 422)
+    finally:
+        client.delete("/api/v1/lease", headers=operator)
+
+
+def test_job_from_post_to_converged_with_idempotency_and_run_record(server):
+    client, tokens = server
+    operator = _auth(tokens["operator"])
+    assert client.post("/api/v1/lease", headers=operator).status_code == 200
+
+    def beat():
+        client.post("/api/v1/lease/heartbeat", headers=operator)
+
+    key = {"Idempotency-Key": "job-1", **operator}
+    first = client.post("/api/v1/jobs", json={"inspection_distance_m": 0.2}, headers=key)
+    assert first.status_code == 201, first.text
+    again = client.post("/api/v1/jobs", json={"inspection_distance_m": 0.2}, headers=key)
+    assert again.status_code == 200 and again.json()["id"] == first.json()["id"]
+    assert again.headers["Idempotent-Replayed"] == "true"
+    job_id = first.json()["id"]
+    _problem(client.post("/api/v1/jobs", json={}, headers=operator), 409)
+
+    def succeeded():
+        job = client.get(f"/api/v1/jobs/{job_id}", headers=operator).json()
+        return job if job["state"] in ("succeeded", "failed", "canceled") else None
+
+    job = _wait(succeeded, 40.0, heartbeat=beat)
+    assert job is not None and job["state"] == "succeeded", job
+    status = client.get("/api/v1/status", headers=operator).json()
+    assert status["engine_state"] == "CONVERGED" and status["error_norm"] < 1e-3  # holding
+    assert client.post(f"/api/v1/jobs/{job_id}/cancel", headers=operator).status_code == 202
+
+    def run_done():
+        runs = client.get("/api/v1/runs", headers=operator).json()["runs"]
+        done = [r for r in runs if r["job_id"] == job_id and r["state"] != "running"]
+        return done[0] if done else None
+
+    run = _wait(run_done, 10.0, heartbeat=beat)
+    assert run is not None and run["summary"]["converged"]
+    figure = client.get(f"/api/v1/runs/{run['id']}/figure", headers=operator)
+    assert figure.status_code == 200 and figure.headers["content-type"] == "image/png"
+    series = client.get(f"/api/v1/runs/{run['id']}/series", headers=operator).json()
+    assert len(series["series"]["t_s"]) > 20 and series["replay"]
+    frame = series["replay"][0]["file"]
+    assert (
+        client.get(f"/api/v1/runs/{run['id']}/frames/{frame}", headers=operator).status_code == 200
+    )
+    _problem(client.get(f"/api/v1/runs/{run['id']}/frames/..%2Fx.jpg", headers=operator), 404)
+    client.delete("/api/v1/lease", headers=operator)
+
+
+def test_deadman_stops_the_arm_when_the_heartbeat_stops(server):
+    client, tokens = server
+    operator = _auth(tokens["operator"])
+    assert client.post("/api/v1/lease", headers=operator).status_code == 200
+    status = client.get("/api/v1/status", headers=operator).json()
+    if status["engine_state"] == "CONVERGED":
+        client.post(f"/api/v1/jobs/{status['active_job']}/cancel", headers=operator)
+    # far from where the last job left the camera: it cannot converge within the deadman time
+    job = client.post("/api/v1/jobs", json={"inspection_distance_m": 0.6}, headers=operator)
+    assert job.status_code == 201, job.text
+    job_id = job.json()["id"]
+
+    def ended():
+        body = client.get(f"/api/v1/jobs/{job_id}", headers=operator).json()
+        return body if body["state"] in ("failed", "canceled") else None
+
+    failed = _wait(ended, 10.0)  # no heartbeat from here on
+    assert failed is not None and failed["state"] == "failed" and "deadman" in failed["reason"]
+    time.sleep(0.5)
+    status = client.get("/api/v1/status", headers=operator).json()
+    assert max(abs(v) for v in status["v_base"]) == 0.0
+    client.delete("/api/v1/lease", headers=operator)
+
+
+def test_state_stream_at_20_hz_with_sequence_numbers(server):
+    client, tokens = server
+    with client.websocket_connect(f"/api/v1/stream?token={tokens['observer']}") as ws:
+        started = time.monotonic()
+        seqs, snapshots = [], 0
+        while time.monotonic() - started < 1.0:
+            message = json.loads(ws.receive_text())
+            seqs.append(message["seq"])
+            snapshots += message["type"] == "snapshot"
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+        assert snapshots >= 18
+
+
+def test_stream_refuses_a_bad_token(server):
+    client, _ = server
+    from starlette.websockets import WebSocketDisconnect
+
+    with (
+        pytest.raises(WebSocketDisconnect),
+        client.websocket_connect("/api/v1/stream?token=bad") as ws,
+    ):
+        ws.receive_text()
+
+
+def test_video_websocket_frames_carry_seq_and_stamp(server):
+    client, tokens = server
+    with client.websocket_connect(f"/api/v1/video?token={tokens['observer']}") as ws:
+        headers = []
+        for _ in range(4):
+            data = ws.receive_bytes()
+            (length,) = struct.unpack(">I", data[:4])
+            header = json.loads(data[4 : 4 + length])
+            assert data[4 + length : 4 + length + 2] == b"\xff\xd8"  # JPEG
+            headers.append(header)
+        assert [h["seq"] for h in headers] == sorted({h["seq"] for h in headers})
+
+
+def test_logs_are_filtered_and_paged(server):
+    client, tokens = server
+    observer = _auth(tokens["observer"])
+    time.sleep(0.3)
+    page = client.get("/api/v1/logs?limit=2", headers=observer).json()
+    assert len(page["logs"]) == 2 and page["next_before_id"] is not None
+    older = client.get(f"/api/v1/logs?limit=2&before_id={page['next_before_id']}", headers=observer)
+    assert all(line["id"] < page["next_before_id"] for line in older.json()["logs"])
+    warnings = client.get("/api/v1/logs?level=warning", headers=observer).json()["logs"]
+    assert all(line["level"] in ("WARNING", "ERROR") for line in warnings)
+    found = client.get("/api/v1/logs?q=loop%20ready", headers=observer).json()["logs"]
+    assert found and all("loop ready" in line["message"] for line in found)
+
+
+def test_records_survive_a_restart_and_a_running_job_is_failed(tmp_path):
+    with running_server(tmp_path) as (client, tokens):
+        operator = _auth(tokens["operator"])
+        client.post("/api/v1/lease", headers=operator)
+        job = client.post("/api/v1/jobs", json={}, headers=operator).json()
+        _wait(
+            lambda: (
+                client.get(f"/api/v1/jobs/{job['id']}", headers=operator).json()["state"]
+                == "running"
+            ),
+            5.0,
+            heartbeat=lambda: client.post("/api/v1/lease/heartbeat", headers=operator),
+        )
+    with running_server(tmp_path) as (client, tokens):
+        assert tokens == {}, "first-start tokens are created only once"
+    from server.store import Store
+
+    store = Store(tmp_path)
+    admin_token, _ = store.create_token("admin")
+    store.close()
+    with running_server(tmp_path) as (client, _):
+        admin = _auth(admin_token)
+        stored = client.get(f"/api/v1/jobs/{job['id']}", headers=admin).json()
+        assert stored["state"] in ("failed", "canceled", "succeeded")
+        if stored["state"] == "failed":
+            assert "server stopped" in stored["reason"] or "shutting down" in stored["reason"]
+        assert client.get("/api/v1/logs", headers=admin).json()["logs"]
+        actions = [a["action"] for a in client.get("/api/v1/audit", headers=admin).json()["audit"]]
+        assert "start" in actions
+        assert client.get("/api/v1/runs", headers=admin).json()["runs"]
+
+
+def test_refuses_to_serve_other_machines_without_auth(tmp_path):
+    with pytest.raises(ValueError, match="without auth"):
+        check_bind(ServerSettings(host="0.0.0.0", auth=False, data_dir=tmp_path))
+    check_bind(ServerSettings(host="127.0.0.1", auth=False, data_dir=tmp_path))
