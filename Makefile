@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/orchard-servo sim --scenario outdoor-wind --out out/live
+	$(BIN)/orchard-servo serve --scenario outdoor-wind --data-dir data
 
 test: $(STAMP)
 	$(BIN)/ruff check .
