@@ -15,6 +15,7 @@ the processing time.
 
 from __future__ import annotations
 
+import os
 import queue
 import sys
 import threading
@@ -52,7 +53,9 @@ from server.runtime.snapshot import (
 )
 
 CONTROL_PERIOD_S = 0.01
-GIL_SWITCH_INTERVAL_S = 0.0005
+GIL_SWITCH_INTERVAL_S = 0.0002
+CONTROL_THREAD_PRIORITY = 10
+"""SCHED_FIFO priority of the control thread (1-99; low, above every normal thread)."""
 
 
 @dataclass(frozen=True)
@@ -700,6 +703,16 @@ class ServoLoop:
         return ellipse_from_features(self._to_px(desired_features(self._job.controller)))
 
 
+def _raise_thread_priority() -> bool:
+    """Give the calling thread (the control stage) a real-time scheduling priority where the OS
+    allows it (Linux, root or CAP_SYS_NICE); False where it does not (the loop runs anyway)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(CONTROL_THREAD_PRIORITY))
+    except (AttributeError, OSError):
+        return False
+    return True
+
+
 class RealtimeRunner:
     """Runs a loop's stages in two real-time threads on a wall clock (the live server).
 
@@ -713,6 +726,8 @@ class RealtimeRunner:
         self._running = threading.Event()
         self._threads: list[threading.Thread] = []
         self.periods_s: list[float] = []
+        self.realtime_priority = False
+        """Whether the control thread got a real-time scheduling priority."""
 
     def start(self) -> None:
         """Start the vision and control threads.
@@ -744,6 +759,7 @@ class RealtimeRunner:
                 time.sleep(0.002)
 
     def _control(self) -> None:
+        self.realtime_priority = _raise_thread_priority()
         next_tick = time.monotonic()
         last = None
         while self._running.is_set():
