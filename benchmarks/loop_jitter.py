@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -74,6 +75,8 @@ def main() -> None:
         "jitter_ms_p50": float(np.percentile(jitter_ms, 50)),
         "jitter_ms_p99": float(np.percentile(jitter_ms, 99)),
         "jitter_ms_max": float(np.max(jitter_ms)),
+        "control_thread_realtime_priority": runner.realtime_priority,
+        "gil_switch_interval_s": sys.getswitchinterval(),
         "frames_rendered": rig.camera.frames_produced,
         "frames_dropped": rig.camera.frames_dropped,
     }
