@@ -85,6 +85,10 @@ class TrackerConfig:
     max_radius_change_lost: float = 1.35
     axis_ratio_tolerance: float = 0.85
     min_visible_fraction: float = 0.3
+    expected_min_support: float = 0.3
+    """Visible outline fraction an apple fitted at the expected point needs (the whole-image
+    search asks for the detector's min_boundary_support, 0.5)."""
+
     decision_decay: float = 0.8
     five_dof: bool = False
     require_confirmation: bool = False
@@ -250,7 +254,8 @@ class AppleTracker:
         return result
 
     def _acquire(self, image_bgr: np.ndarray, t_s: float) -> TrackResult:
-        self._candidates = tuple(detect_candidates(image_bgr, self.detector_config))
+        candidates = detect_candidates(image_bgr, self.detector_config)
+        self._candidates = tuple(candidates + self._expected_apple(image_bgr, candidates))
         selection = self.decision.update(self._candidates)
         if selection is None:
             self._set_state(
@@ -278,6 +283,35 @@ class AppleTracker:
             selection.candidate, f"selected after {selection.cycles} cycles (max D > T)"
         )
         return self._track(image_bgr, t_s)
+
+    def _expected_apple(self, image_bgr: np.ndarray, found: list[Candidate]) -> list[Candidate]:
+        """The apple at the expected point (the planner's model, the operator's tap, the lost
+        target's last position), found by the tracker's own ROI fit rather than by the Hough
+        search: a leaf across the middle of an expected apple leaves two crescents whose
+        circle the Hough accumulator misses but RANSAC joins, and where an apple is expected
+        a partial outline is evidence enough. At most one candidate, none if the whole-image
+        search already found one there or the fit is not a plausible apple at that point."""
+        expectation = self.decision.expectation
+        if expectation is None:
+            return []
+        x, y, r = expectation.x_px, expectation.y_px, expectation.r_px
+        if any(np.hypot(c.x_px - x, c.y_px - y) < 0.5 * r for c in found):
+            return []
+        prior = Ellipse(x, y, r, r, 0.0)
+        fit = self._fit_in_roi(image_bgr, Roi(x, y, self.config.roi_scale * r), prior)
+        if fit is None:
+            return []
+        e = fit.ellipse
+        radius = float(np.sqrt(e.semi_major * e.semi_minor))
+        limit = self.config.max_radius_change_lost
+        visible = self._visible_fraction(fit)
+        if (
+            np.hypot(e.xc - x, e.yc - y) >= 0.5 * r
+            or not 1 / limit <= radius / r <= limit
+            or visible < self.config.expected_min_support
+        ):
+            return []
+        return [Candidate(e.xc, e.yc, radius, visible)]
 
     def _lost_target_candidate(self) -> Candidate | None:
         """This cycle's candidate that can be the lost apple and where D exceeds T, if any: D's
