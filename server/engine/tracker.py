@@ -84,8 +84,11 @@ class TrackerConfig:
     max_radius_change: float = 1.1
     max_radius_change_lost: float = 1.35
     axis_ratio_tolerance: float = 0.85
-    min_visible_fraction: float = 0.3
-    expected_min_support: float = 0.3
+    min_visible_fraction: float = 0.2
+    explicit_gate: float = 1.0
+    """With an explicit expected point, the selected apple's centre must lie within this many
+    expected radii of it: a neighbour seen more often must not win over a tapped apple."""
+    expected_min_support: float = 0.2
     """Visible outline fraction an apple fitted at the expected point needs (the whole-image
     search asks for the detector's min_boundary_support, 0.5)."""
 
@@ -197,6 +200,7 @@ class AppleTracker:
         """Whether the target's size is known from a fit (not only from a detection)."""
         self._hue_range_deg: tuple[float, float] | None = None
         self._lost_target: Ellipse | None = None
+        self._explicit = False
         self._candidates: tuple[Candidate, ...] = ()
         self.restart()
 
@@ -204,7 +208,10 @@ class AppleTracker:
         self, x_px: float | None = None, y_px: float | None = None, r_px: float | None = None
     ) -> None:
         """Search again, expecting the target at (x, y) px (default: the principal point) with
-        radius r px (default: the expected radius); any apple may be selected."""
+        radius r px (default: the expected radius). Given a point (a tap, the planner's model,
+        the lost target's place), only an apple there may be selected (``explicit_gate``);
+        without one, any apple may."""
+        self._explicit = x_px is not None and y_px is not None
         x = self.intrinsics.cx_px if x_px is None else x_px
         y = self.intrinsics.cy_px if y_px is None else y_px
         self.decision.reset(Expectation(x, y, self.expected_radius_px if r_px is None else r_px))
@@ -262,6 +269,21 @@ class AppleTracker:
                 TrackerState.SELECTING,
                 f"cycle {self.decision.cycles}: {len(self._candidates)} candidates, "
                 f"max D {self.decision.peak()[0]:.2f} <= T {self.decision.config.threshold}",
+            )
+            return self._result(t_s)
+        expectation = self.decision.expectation
+        chosen = selection.candidate
+        if (
+            self._explicit
+            and self._lost_target is None
+            and expectation is not None
+            and np.hypot(chosen.x_px - expectation.x_px, chosen.y_px - expectation.y_px)
+            > self.config.explicit_gate * expectation.r_px
+        ):
+            self._set_state(
+                TrackerState.SELECTING,
+                f"candidate at ({chosen.x_px:.0f}, {chosen.y_px:.0f}) px is not at the expected "
+                f"point ({expectation.x_px:.0f}, {expectation.y_px:.0f}); still searching",
             )
             return self._result(t_s)
         if self._lost_target is not None and not self._is_lost_target(selection.candidate):
