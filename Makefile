@@ -20,6 +20,7 @@ run: $(STAMP)
 	$(BIN)/orchard-servo serve --scenario outdoor-wind --data-dir data
 
 test: $(STAMP)
+	.ci/ensure-chromium
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fastapi import FastAPI
-from fastapi.responses import RedirectResponse
+from fastapi.responses import FileResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
 
 from server.api import problems, routes, streams
 from server.runtime.host import EngineHost, HostSettings
@@ -99,8 +100,16 @@ def create_app(
         target = "/ui/" if (WEB_DIR / "index.html").is_file() else "/docs"
         return RedirectResponse(target)
 
-    if (WEB_DIR / "index.html").is_file():
-        from fastapi.staticfiles import StaticFiles
+    @app.get("/vendor/plotly.min.js", include_in_schema=False)
+    def plotly_js() -> FileResponse:
+        """plotly.js from the plotly wheel the server depends on: no CDN, nothing copied."""
+        import plotly
 
+        return FileResponse(
+            Path(plotly.__file__).parent / "package_data" / "plotly.min.js",
+            media_type="text/javascript",
+        )
+
+    if (WEB_DIR / "index.html").is_file():
         app.mount("/ui", StaticFiles(directory=WEB_DIR, html=True), name="ui")
     return app

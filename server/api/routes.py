@@ -84,6 +84,11 @@ def status_of(host: EngineHost, snapshot: Snapshot) -> schemas.Status:
         error_norm=snapshot.error_norm,
         v_cam=_list(snapshot.v_cam),
         v_base=_list(snapshot.v_base),
+        candidates=[
+            schemas.CandidateOut(id=c.candidate_id, x=c.x_px, y=c.y_px, r=c.r_px, score=c.score)
+            for c in snapshot.candidates
+        ],
+        roi_px=None if snapshot.roi_px is None else [float(v) for v in snapshot.roi_px],
         active_job=snapshot.job_id if snapshot.state in ACTIVE_STATES else None,
         lease=_lease_state(host),
     )

@@ -184,6 +184,8 @@ class Status(BaseModel):
     error_norm: float | None
     v_cam: list[float]
     v_base: list[float]
+    candidates: list[CandidateOut]
+    roi_px: list[float] | None
     active_job: str | None
     lease: LeaseState
 

@@ -1,0 +1,187 @@
+"""The dashboard in headless Chromium (Playwright driving Debian's chromium) against the live
+server on the simulated arm and orchard: sign in, frames arrive, tap an apple, Start leads to
+SERVOING and CONVERGED, STOP halts, plots and logs update, an observer sees no Start button.
+Screenshots of each step go to artifacts/screenshots/; the frame rate and the capture-to-display
+latency seen in the browser go to artifacts/dashboard_metrics.json (measured, not asserted:
+speed targets live in benchmarks)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+
+from server.api.app import ServerSettings, create_app
+from server.runtime.host import HostSettings
+
+ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+if CHROMIUM is None:
+    if os.environ.get("CI") == "true":
+        pytest.fail("CI=true but no chromium: `make test` installs Debian's chromium as root")
+    pytest.skip(
+        "no chromium on this machine (install Debian's chromium, e.g. `make test` as root)",
+        allow_module_level=True,
+    )
+
+sync_api = pytest.importorskip("playwright.sync_api")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    port = _free_port()
+    tokens: dict[str, str] = {}
+    app = create_app(
+        ServerSettings(
+            port=port,
+            data_dir=tmp_path_factory.mktemp("dash"),
+            engine=HostSettings(scenario="indoor"),
+        ),
+        on_ready=lambda app: tokens.update(app.state.new_tokens),
+    )
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while not tokens and time.monotonic() < deadline:
+        time.sleep(0.1)
+    created = httpx.post(
+        f"{base}/api/v1/tokens",
+        json={"role": "observer"},
+        headers={"Authorization": f"Bearer {tokens['admin']}"},
+    )
+    tokens["observer"] = created.json()["token"]
+    yield base, tokens
+    server.should_exit = True
+    thread.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_api.sync_playwright() as playwright:
+        launched = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield launched
+        launched.close()
+
+
+def _shot(page, name: str) -> None:
+    (ARTIFACTS / "screenshots").mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "screenshots" / f"{name}.png"))
+
+
+def _sign_in(browser, base: str, token: str):
+    page = browser.new_page(viewport={"width": 1024, "height": 768})
+    page.goto(f"{base}/")
+    page.fill("#token", token)
+    page.click("#signin-form button[type=submit]")
+    page.wait_for_selector("#main:not([hidden])", timeout=10_000)
+    return page
+
+
+def _engine_state(page) -> str:
+    return page.inner_text("#engine-state")
+
+
+def test_operator_flow_end_to_end(live, browser):
+    base, tokens = live
+    page = _sign_in(browser, base, tokens["operator"])
+    _shot(page, "1-signed-in")
+    page.wait_for_function("window.orchardMetrics.framesShown > 10", timeout=20_000)
+    _shot(page, "2-frames")
+
+    page.wait_for_function(
+        "(window.orchardMetrics.lastStatus?.candidates || []).length > 0", timeout=20_000
+    )
+    candidate = page.evaluate("window.orchardMetrics.lastStatus.candidates[0]")
+    page.click("#lease-take")
+    page.wait_for_function("window.orchardMetrics.lastStatus?.lease.holder !== null", timeout=5_000)
+    box = page.locator("#camera").bounding_box()
+    scale = min(box["width"] / 640, box["height"] / 480)
+    page.mouse.click(
+        box["x"] + (box["width"] - 640 * scale) / 2 + candidate["x"] * scale,
+        box["y"] + (box["height"] - 480 * scale) / 2 + candidate["y"] * scale,
+    )
+    headers = {"Authorization": f"Bearer {tokens['operator']}"}
+    deadline = time.monotonic() + 5
+    selected = []
+    while not selected and time.monotonic() < deadline:
+        logs = httpx.get(f"{base}/api/v1/logs?q=operator%20selected", headers=headers).json()
+        selected = logs["logs"]
+        time.sleep(0.2)
+    assert selected, "the tap did not reach the server as a selection"
+    _shot(page, "3-selected")
+
+    page.click("#start")
+    page.wait_for_function(
+        "['SERVOING', 'CONVERGED'].includes(document.querySelector('#engine-state').textContent)",
+        timeout=15_000,
+    )
+    _shot(page, "4-servoing")
+    page.wait_for_function(
+        "document.querySelector('#engine-state').textContent === 'CONVERGED'", timeout=40_000
+    )
+    _shot(page, "5-converged")
+    traces = page.locator("#plot-error .scatterlayer .trace").count()
+    assert traces >= 5, "the error plot has no traces"
+    assert page.locator("#log-lines li").count() > 0
+
+    page.keyboard.press("Escape")
+    page.wait_for_function(
+        "document.querySelector('#engine-state').textContent === 'ABORTED'", timeout=5_000
+    )
+    _shot(page, "6-stopped")
+    status = httpx.get(f"{base}/api/v1/status", headers=headers).json()
+    assert "STOP" in status["engine_reason"]
+
+    metrics = page.evaluate(
+        "(() => { const m = window.orchardMetrics; return {frames: m.framesShown,"
+        " latencies: m.latenciesMs.slice()}; })()"
+    )
+    ARTIFACTS.mkdir(exist_ok=True)
+    (ARTIFACTS / "dashboard_metrics.json").write_text(json.dumps(metrics))
+    page.close()
+
+
+def test_observer_sees_no_start_button_but_stop(live, browser):
+    base, tokens = live
+    page = _sign_in(browser, base, tokens["observer"])
+    assert not page.locator("#start").is_visible()
+    assert page.locator("#stop").is_visible()
+    _shot(page, "7-observer")
+    page.close()
+
+
+def test_wrong_token_is_refused(live, browser):
+    base, _ = live
+    page = browser.new_page()
+    page.goto(f"{base}/")
+    page.fill("#token", "not-a-token")
+    page.click("#signin-form button[type=submit]")
+    page.wait_for_function("document.querySelector('#signin-error').textContent.length > 0")
+    assert "unknown" in page.inner_text("#signin-error")
+    page.close()
