@@ -263,7 +263,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         data_dir=args.data_dir,
         auth=not args.no_auth,
         engine=HostSettings(
-            scenario=args.scenario, robot=args.robot, camera=args.camera, deadman_s=args.deadman_s
+            scenario=args.scenario,
+            robot=args.robot,
+            camera=args.camera,
+            deadman_s=args.deadman_s,
+            view3d=not args.no_view,
         ),
     )
     try:
@@ -423,6 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--deadman-s", type=float, default=0.5, help="lease heartbeat timeout that stops the arm"
     )
     serve.add_argument("--no-auth", action="store_true", help="no tokens (loopback only)")
+    serve.add_argument("--no-view", action="store_true", help="no 3-D arm view (viser)")
     serve.set_defaults(handler=_cmd_serve)
 
     token = sub.add_parser("token", help="create, revoke or list API tokens")

@@ -32,6 +32,7 @@ CHROMIUM_ARGS = [
     "--disable-background-networking",
     "--disable-component-update",
     "--disable-sync",
+    "--enable-unsafe-swiftshader",
 ]
 
 if CHROMIUM is None:
@@ -173,6 +174,24 @@ def test_observer_sees_no_start_button_but_stop(live, browser):
     assert not page.locator("#start").is_visible()
     assert page.locator("#stop").is_visible()
     _shot(page, "7-observer")
+    page.close()
+
+
+def test_3d_view_draws_the_arm(live, browser):
+    base, tokens = live
+    page = _sign_in(browser, base, tokens["observer"])
+    page.click("#tab-3d")
+    frame = page.frame_locator("#view3d")
+    canvas = frame.locator("canvas").first
+    canvas.wait_for(timeout=20_000)
+    time.sleep(4)  # WebGL needs a few seconds of real time before it draws
+    _shot(page, "8-3d-view")
+    png = canvas.screenshot()
+    import cv2
+    import numpy as np
+
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert image is not None and float(image.std()) > 5.0, "the 3-D canvas is blank"
     page.close()
 
 

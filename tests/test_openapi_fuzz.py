@@ -36,7 +36,7 @@ def live_server(tmp_path_factory):
         ServerSettings(
             port=port,
             data_dir=tmp_path_factory.mktemp("fuzz"),
-            engine=HostSettings(scenario="indoor"),
+            engine=HostSettings(scenario="indoor", view3d=False),
         ),
         on_ready=lambda app: tokens.update(app.state.new_tokens),
     )

@@ -21,7 +21,7 @@ SCENARIO = "indoor"
 @contextmanager
 def running_server(data_dir, deadman_s: float = 0.5):
     settings = ServerSettings(
-        data_dir=data_dir, engine=HostSettings(scenario=SCENARIO, deadman_s=deadman_s)
+        data_dir=data_dir, engine=HostSettings(scenario=SCENARIO, deadman_s=deadman_s, view3d=False)
     )
     app = create_app(settings)
     with TestClient(app) as client:

@@ -302,6 +302,18 @@ $("theme").addEventListener("click", () => {
   $("theme").textContent = dark ? "Daylight theme" : "Dark theme";
 });
 
+// ----- 3D view (viser, served by the same server at /viser/) ------------------------------
+
+function showTab(threeD) {
+  $("plots-body").hidden = threeD;
+  $("view3d").hidden = !threeD;
+  $("tab-plots").setAttribute("aria-selected", String(!threeD));
+  $("tab-3d").setAttribute("aria-selected", String(threeD));
+  if (threeD && !$("view3d").src) $("view3d").src = "/viser/";
+}
+$("tab-plots").addEventListener("click", () => showTab(false));
+$("tab-3d").addEventListener("click", () => showTab(true));
+
 // ----- plots -----------------------------------------------------------------------------
 
 const ERROR_NAMES = ["x_g", "y_g", "n20", "n11", "n02"];

@@ -16,7 +16,7 @@ from fastapi import FastAPI
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
-from server.api import problems, routes, streams
+from server.api import problems, routes, streams, viser_relay
 from server.runtime.host import EngineHost, HostSettings
 from server.store import Store
 
@@ -94,6 +94,7 @@ def create_app(
     for router in routes.ROUTERS:
         app.include_router(router, prefix=API_PREFIX)
     app.include_router(streams.router, prefix=API_PREFIX)
+    app.include_router(viser_relay.router)
 
     @app.get("/", include_in_schema=False)
     def index() -> RedirectResponse:

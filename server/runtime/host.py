@@ -68,6 +68,8 @@ class HostSettings:
     robot: str = "sim"
     camera: str = "sim"
     deadman_s: float = 0.5
+    view3d: bool = True
+    """Run the viser 3-D arm view (served at /viser/)."""
     controller: ControllerConfig = field(default_factory=ControllerConfig)
 
 
@@ -217,6 +219,16 @@ class EngineHost:
         self.loop.on_tick = self._on_tick
         self.loop.on_frame = self._on_frame
         self.runner = RealtimeRunner(self.loop)
+        self.view = None
+        if settings.view3d:
+            from server.runtime.view3d import ArmView
+
+            intrinsics = self.world.intrinsics
+            self.view = ArmView(
+                self.loop.publisher,
+                fov_y_rad=float(np.radians(intrinsics.fov_deg[1])),
+                aspect=intrinsics.width_px / intrinsics.height_px,
+            )
         self.started_wall = time.time()
         self._lock = threading.Lock()
         self._frame: Frame | None = None
@@ -239,6 +251,8 @@ class EngineHost:
         self.store.fail_interrupted_jobs(reason)
         self.store.fail_interrupted_runs(reason)
         self.runner.start()
+        if self.view is not None:
+            self.view.start()
         self._monitor_running.set()
         self._monitor = threading.Thread(target=self._monitor_loop, name="monitor", daemon=True)
         self._monitor.start()
@@ -253,6 +267,8 @@ class EngineHost:
             self._monitor.join(timeout=2.0)
         self._observe_state()
         self._forward_logs()
+        if self.view is not None:
+            self.view.close()
 
     # ----- reads --------------------------------------------------------------------------
 
