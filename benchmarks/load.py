@@ -15,28 +15,19 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import socket
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import httpx
 import numpy as np
-import uvicorn
 import websockets
 from rich.console import Console
 
-from server.api.app import ServerSettings, create_app
+from server.api.app import ServerSettings, free_port, serve_in_background
 from server.bench_render import machine_info
 from server.runtime.host import HostSettings
 from server.runtime.loop import CONTROL_PERIOD_S
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _periods_stats(periods_s: list[float]) -> dict:
@@ -143,19 +134,19 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = parser.parse_args()
     console = Console()
-    port = _free_port()
-    tokens: dict[str, str] = {}
     data_dir = Path(tempfile.mkdtemp(prefix="orchard-load-"))
-    app = create_app(
-        ServerSettings(port=port, data_dir=data_dir, engine=HostSettings(scenario=args.scenario)),
-        on_ready=lambda app: tokens.update(app.state.new_tokens),
+    settings = ServerSettings(
+        port=free_port(), data_dir=data_dir, engine=HostSettings(scenario=args.scenario)
     )
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    base = f"http://127.0.0.1:{port}"
-    while not tokens:
-        time.sleep(0.1)
+    with serve_in_background(settings) as (base, tokens, app):
+        report = _measure(app, base, tokens, args, console)
+    summary = {k: v for k, v in report.items() if not isinstance(v, list)}
+    console.print(summary)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "load.json").write_text(json.dumps(report, indent=2))
+
+
+def _measure(app, base: str, tokens: dict, args, console: Console) -> dict:
     admin = {"Authorization": f"Bearer {tokens['admin']}"}
     for role in ("observer", "planner"):
         created = httpx.post(f"{base}/api/v1/tokens", json={"role": role}, headers=admin)
@@ -168,9 +159,7 @@ def main() -> None:
     console.print(f"load: {args.viewers} stream + {args.viewers} video viewers, a planner, a job")
     result = asyncio.run(_load(base, tokens, args.viewers, args.seconds))
     loaded = _periods_stats(list(runner.periods_s)[mark:])
-    server.should_exit = True
-    thread.join(timeout=15)
-    report = {
+    return {
         "machine": machine_info(),
         "baseline_control": baseline,
         "loaded_control": loaded,
@@ -179,10 +168,6 @@ def main() -> None:
         "stream_snapshots_per_s_min": min(result["stream_snapshots_per_s"], default=0.0),
         "video_frames_per_s_min": min(result["video_frames_per_s"], default=0.0),
     }
-    summary = {k: v for k, v in report.items() if not isinstance(v, list)}
-    console.print(summary)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "load.json").write_text(json.dumps(report, indent=2))
 
 
 if __name__ == "__main__":

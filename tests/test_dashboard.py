@@ -10,16 +10,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
-import threading
 import time
 from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 
-from server.api.app import ServerSettings, create_app
+from server.api.app import ServerSettings, free_port, serve_in_background
 from server.runtime.host import HostSettings
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
@@ -46,40 +43,21 @@ if CHROMIUM is None:
 sync_api = pytest.importorskip("playwright.sync_api")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
-    port = _free_port()
-    tokens: dict[str, str] = {}
-    app = create_app(
-        ServerSettings(
-            port=port,
-            data_dir=tmp_path_factory.mktemp("dash"),
-            engine=HostSettings(scenario="indoor"),
-        ),
-        on_ready=lambda app: tokens.update(app.state.new_tokens),
+    settings = ServerSettings(
+        port=free_port(),
+        data_dir=tmp_path_factory.mktemp("dash"),
+        engine=HostSettings(scenario="indoor"),
     )
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while not tokens and time.monotonic() < deadline:
-        time.sleep(0.1)
-    created = httpx.post(
-        f"{base}/api/v1/tokens",
-        json={"role": "observer"},
-        headers={"Authorization": f"Bearer {tokens['admin']}"},
-    )
-    tokens["observer"] = created.json()["token"]
-    yield base, tokens
-    server.should_exit = True
-    thread.join(timeout=10)
+    with serve_in_background(settings) as (base, tokens, _):
+        created = httpx.post(
+            f"{base}/api/v1/tokens",
+            json={"role": "observer"},
+            headers={"Authorization": f"Bearer {tokens['admin']}"},
+        )
+        tokens["observer"] = created.json()["token"]
+        yield base, tokens
 
 
 @pytest.fixture(scope="module")

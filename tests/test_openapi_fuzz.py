@@ -3,54 +3,28 @@ never give a 5xx, and every response matches its documented schema."""
 
 from __future__ import annotations
 
-import socket
-import threading
-import time
-
-import httpx
 import pytest
 import schemathesis
-import uvicorn
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import response_schema_conformance
 
-from server.api.app import ServerSettings, create_app
+from server.api.app import ServerSettings, free_port, serve_in_background
 from server.runtime.host import HostSettings
 
 STREAMING = ("/api/v1/video.mjpeg",)
 """Endpoints that never end (the video): fuzzing them would wait forever."""
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def live_server(tmp_path_factory):
-    port = _free_port()
-    tokens: dict[str, str] = {}
-    app = create_app(
-        ServerSettings(
-            port=port,
-            data_dir=tmp_path_factory.mktemp("fuzz"),
-            engine=HostSettings(scenario="indoor", view3d=False),
-        ),
-        on_ready=lambda app: tokens.update(app.state.new_tokens),
+    settings = ServerSettings(
+        port=free_port(),
+        data_dir=tmp_path_factory.mktemp("fuzz"),
+        engine=HostSettings(scenario="indoor", view3d=False),
     )
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="error"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and not tokens:
-        time.sleep(0.1)
-    httpx.get(f"{base}/api/v1/health", timeout=5)
-    yield base, tokens
-    server.should_exit = True
-    thread.join(timeout=10)
+    with serve_in_background(settings) as (base, tokens, _):
+        yield base, tokens
 
 
 def test_no_server_errors_and_responses_match_their_schemas(live_server):
