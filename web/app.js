@@ -12,6 +12,7 @@ const state = {
   me: null, status: null, statusByImage: new Map(), holdsLease: false,
   lastStreamAt: 0, lastVideoAt: 0, clockOffset: null, jobId: null,
   series: { t: [], e: [[], [], [], [], []], norm: [], v: [[], [], [], [], [], []] },
+  lastSampleT: null, plotsReady: false,
   logs: [], stream: null, video: null,
 };
 // what the browser tests read: frames shown and capture-to-display latency (ms)
@@ -319,46 +320,62 @@ $("tab-3d").addEventListener("click", () => showTab(true));
 const ERROR_NAMES = ["x_g", "y_g", "n20", "n11", "n02"];
 const VELOCITY_NAMES = ["vx", "vy", "vz", "wx", "wy", "wz"];
 
+const PLOT_SAMPLE_S = 0.1, PLOT_POINTS = Math.round(PLOT_WINDOW_S / PLOT_SAMPLE_S);
+
+function emptyPending() {
+  return { t: [], e: [[], [], [], [], []], norm: [], v: [[], [], [], [], [], []] };
+}
+
 function resetSeries() {
-  state.series = { t: [], e: [[], [], [], [], []], norm: [], v: [[], [], [], [], [], []] };
+  state.series = emptyPending();
+  state.lastSampleT = null;
+  if (window.Plotly && state.plotsReady) drawEmptyPlots();
 }
 
 function recordSeries(status) {
+  // one sample per PLOT_SAMPLE_S (10 Hz); the plots only get what is new since their last draw
+  if (state.lastSampleT !== null && status.t_s - state.lastSampleT < PLOT_SAMPLE_S) return;
+  state.lastSampleT = status.t_s;
   const s = state.series;
   s.t.push(status.t_s);
   for (let i = 0; i < 5; i++) s.e[i].push(status.error ? status.error[i] : null);
   s.norm.push(status.error_norm);
   for (let i = 0; i < 6; i++) s.v[i].push(status.v_cam[i]);
-  while (s.t.length && s.t[s.t.length - 1] - s.t[0] > PLOT_WINDOW_S) {
-    s.t.shift(); s.norm.shift();
-    s.e.forEach((a) => a.shift());
-    s.v.forEach((a) => a.shift());
-  }
 }
 
 const plotLayout = (title, yTitle) => ({
   title: { text: title, font: { size: 13 } }, margin: { l: 48, r: 8, t: 24, b: 28 },
   xaxis: { title: { text: "t (s)" } }, yaxis: { title: { text: yTitle } },
-  legend: { orientation: "h", x: 1, xanchor: "right", y: 1.15, font: { size: 10 } }, paper_bgcolor: "rgba(0,0,0,0)",
-  plot_bgcolor: "rgba(0,0,0,0)", font: { color: getComputedStyle(document.body).color },
+  legend: { orientation: "h", x: 1, xanchor: "right", y: 1.15, font: { size: 10 } },
+  paper_bgcolor: "rgba(0,0,0,0)", plot_bgcolor: "rgba(0,0,0,0)",
+  font: { color: getComputedStyle(document.body).color },
 });
+
+function drawEmptyPlots() {
+  const errors = ERROR_NAMES.map((name) => ({ x: [], y: [], name, mode: "lines" }));
+  errors.push({ x: [], y: [], name: "sum of squares", mode: "lines", line: { dash: "dash", color: "#888" } });
+  const velocities = VELOCITY_NAMES.map((name) => ({ x: [], y: [], name, mode: "lines" }));
+  const config = { displayModeBar: false, responsive: true };
+  Plotly.react("plot-error", errors, plotLayout("feature error", "normalised"), config);
+  Plotly.react("plot-velocity", velocities, plotLayout("camera velocity", "m/s, rad/s"), config);
+}
 
 function setUpPlots() {
   if (!window.Plotly) return;
-  Plotly.newPlot("plot-error", [], plotLayout("feature error", "normalised"), { displayModeBar: false, responsive: true });
-  Plotly.newPlot("plot-velocity", [], plotLayout("camera velocity", "m/s, rad/s"), { displayModeBar: false, responsive: true });
+  drawEmptyPlots();
+  state.plotsReady = true;
   setInterval(updatePlots, PLOT_PERIOD_MS);
 }
 
 function updatePlots() {
+  // extendTraces appends the new samples only: redrawing whole arrays ten times a second
+  // would take the browser's main thread from the video
   const s = state.series;
-  // copies: Plotly.react redraws only arrays it has not seen (it compares references)
-  const t = s.t.slice();
-  const errors = ERROR_NAMES.map((name, i) => ({ x: t, y: s.e[i].slice(), name, mode: "lines" }));
-  errors.push({ x: t, y: s.norm.slice(), name: "sum of squares", mode: "lines", line: { dash: "dash", color: "#888" } });
-  Plotly.react("plot-error", errors, plotLayout("feature error", "normalised"));
-  const velocities = VELOCITY_NAMES.map((name, i) => ({ x: t, y: s.v[i].slice(), name, mode: "lines" }));
-  Plotly.react("plot-velocity", velocities, plotLayout("camera velocity", "m/s, rad/s"));
+  if (!s.t.length) return;
+  state.series = emptyPending();
+  const times = (n) => Array.from({ length: n }, () => s.t);
+  Plotly.extendTraces("plot-error", { x: times(6), y: [...s.e, s.norm] }, [0, 1, 2, 3, 4, 5], PLOT_POINTS);
+  Plotly.extendTraces("plot-velocity", { x: times(6), y: s.v }, [0, 1, 2, 3, 4, 5], PLOT_POINTS);
 }
 
 // ----- logs ------------------------------------------------------------------------------

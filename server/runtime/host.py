@@ -218,6 +218,7 @@ class EngineHost:
         )
         self.loop.on_tick = self._on_tick
         self.loop.on_frame = self._on_frame
+        self.loop.on_capture = self._on_capture
         self.runner = RealtimeRunner(self.loop)
         self.view = None
         if settings.view3d:
@@ -425,11 +426,14 @@ class EngineHost:
         if recorder is not None:
             recorder.on_tick(tick)
 
-    def _on_frame(self, frame: Frame, result: TrackResult) -> None:
+    def _on_capture(self, frame: Frame) -> None:
+        """Viewers get the frame before tracking: video latency does not wait for vision."""
         with self._lock:
             self._frame = frame
         with self._frame_event:
             self._frame_event.notify_all()
+
+    def _on_frame(self, frame: Frame, result: TrackResult) -> None:
         recorder = self._recorder
         if recorder is not None:
             snapshot = self.snapshot()

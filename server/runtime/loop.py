@@ -191,6 +191,7 @@ class ServoLoop:
         publisher: Publisher | None = None,
         on_tick: Callable[[TickRecord], None] | None = None,
         on_frame: Callable[[Frame, TrackResult], None] | None = None,
+        on_capture: Callable[[Frame], None] | None = None,
     ) -> None:
         self.kinematics = kinematics.clone()
         self.arm = arm
@@ -202,6 +203,8 @@ class ServoLoop:
         self.publisher = publisher or Publisher()
         self.on_tick = on_tick
         self.on_frame = on_frame
+        self.on_capture = on_capture
+        """Called with each frame as soon as it is read, before tracking (live video)."""
         self._commands: queue.SimpleQueue[Command] = queue.SimpleQueue()
         self._stop_requested = threading.Event()
         self._stop_reason = ""
@@ -279,6 +282,8 @@ class ServoLoop:
             action(tracker)
         if frame is None:
             return None
+        if self.on_capture is not None:
+            self.on_capture(frame)
         try:
             result = tracker.process(frame.image_bgr, frame.stamp_s)
         except Exception as error:
