@@ -137,12 +137,51 @@ def test_operator_flow_end_to_end(live, browser):
     status = httpx.get(f"{base}/api/v1/status", headers=headers).json()
     assert "STOP" in status["engine_reason"]
 
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:  # the run's record and figure are written as it ends
+        runs = httpx.get(f"{base}/api/v1/runs", headers=headers).json()["runs"]
+        if runs and runs[0]["state"] != "running":
+            break
+        time.sleep(0.3)
+    page.evaluate("loadRuns()")
+    page.wait_for_selector("#run-list button", timeout=15_000)
+    page.click("#run-list button")
+    page.wait_for_selector("#run-detail img", timeout=15_000)
+    page.wait_for_selector("#replay-plot .main-svg", timeout=15_000)
+    slider = page.locator("#run-detail input[type=range]")
+    last = int(slider.get_attribute("max"))
+    slider.evaluate(f"(s) => {{ s.value = {last}; s.dispatchEvent(new Event('input')); }}")
+    page.wait_for_function(
+        "document.getElementById('replay-plot').layout.shapes[0].x0 > 1.0", timeout=5_000
+    )
+    _shot(page, "6b-replay")
+
     metrics = page.evaluate(
         "(() => { const m = window.orchardMetrics; return {frames: m.framesShown,"
         " latencies: m.latenciesMs.slice()}; })()"
     )
     ARTIFACTS.mkdir(exist_ok=True)
     (ARTIFACTS / "dashboard_metrics.json").write_text(json.dumps(metrics))
+    page.close()
+
+
+@pytest.mark.parametrize("size", [(1024, 768), (1280, 800)])
+def test_main_view_fits_a_landscape_tablet_without_scrolling(live, browser, size):
+    base, tokens = live
+    page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    page.goto(f"{base}/")
+    page.fill("#token", tokens["observer"])
+    page.click("#signin-form button[type=submit]")
+    page.wait_for_selector("#main:not([hidden])")
+    page.wait_for_function("window.orchardMetrics.framesShown > 2", timeout=20_000)
+    overflow = page.evaluate("document.scrollingElement.scrollHeight - window.innerHeight")
+    assert overflow <= 0, f"the main view scrolls by {overflow} px at {size}"
+    small = page.evaluate(
+        "[...document.querySelectorAll('button')].filter(b => b.offsetParent !== null"
+        " && (b.offsetHeight < 48 || b.offsetWidth < 48)).map(b => b.textContent)"
+    )
+    assert not small, f"touch targets under 48 px: {small}"
+    _shot(page, f"9-main-{size[0]}x{size[1]}")
     page.close()
 
 

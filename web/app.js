@@ -115,7 +115,11 @@ function onStatus(status) {
 }
 
 function onJobEvent(event) {
-  if (["failed", "canceled", "succeeded"].includes(event.state)) setTimeout(loadRuns, 1500);
+  // the run's record and figure are written as it ends: look twice
+  if (["failed", "canceled", "succeeded"].includes(event.state)) {
+    setTimeout(loadRuns, 1500);
+    setTimeout(loadRuns, 6000);
+  }
 }
 
 setInterval(() => {
@@ -455,9 +459,25 @@ async function showRun(run) {
   const slider = document.createElement("input");
   slider.type = "range"; slider.min = 0; slider.max = series.replay.length - 1; slider.value = 0;
   slider.setAttribute("aria-label", "replay position");
-  detail.append(slider, canvas);
+  const plot = document.createElement("div");
+  plot.id = "replay-plot";
+  plot.style.height = "180px";
+  detail.append(slider, canvas, plot);
+  const t = series.series.t_s;
+  const norm = series.series.error_norm;
+  const vz = series.series.v_cam.map((v) => v[2]);
+  const cursor = (x) => [{ type: "line", x0: x, x1: x, yref: "paper", y0: 0, y1: 1,
+                           line: { color: "#d00", width: 2 } }];
+  if (window.Plotly) {
+    Plotly.newPlot(plot, [
+      { x: t, y: norm, name: "sum of squared errors", mode: "lines" },
+      { x: t, y: vz, name: "vz (m/s)", mode: "lines", yaxis: "y2" },
+    ], { ...plotLayout("replay", "error"), yaxis2: { overlaying: "y", side: "right" },
+         shapes: cursor(series.replay[0].t_s) }, { displayModeBar: false, responsive: true });
+  }
   const draw = async () => {
     const frame = series.replay[Number(slider.value)];
+    if (window.Plotly) Plotly.relayout(plot, { shapes: cursor(frame.t_s) });
     const url = await blobUrl(`/runs/${run.id}/frames/${frame.file}`);
     if (!url) return;
     const bitmap = await createImageBitmap(await (await fetch(url)).blob());
