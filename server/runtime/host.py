@@ -224,11 +224,8 @@ class EngineHost:
         if settings.view3d:
             from server.runtime.view3d import ArmView
 
-            intrinsics = self.world.intrinsics
             self.view = ArmView(
-                self.loop.publisher,
-                fov_y_rad=float(np.radians(intrinsics.fov_deg[1])),
-                aspect=intrinsics.width_px / intrinsics.height_px,
+                self.loop.publisher, self.world.intrinsics, self.world.target.radius_m
             )
         self.started_wall = time.time()
         self._lock = threading.Lock()

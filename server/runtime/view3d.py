@@ -15,7 +15,9 @@ from collections import deque
 
 import numpy as np
 
-from server.engine.spatial import look_at_rotation
+from server.engine.camera import CameraIntrinsics
+from server.engine.features import sphere_center_from_features
+from server.engine.spatial import look_at_rotation, transform_points
 from server.hardware.mico_description import load_display_model
 from server.runtime.snapshot import Publisher
 
@@ -24,6 +26,8 @@ TRAIL_POINTS = 300
 TARGET_RGB = (230, 40, 40)
 CAMERA_RGB = (20, 120, 255)
 GHOST_RGB = (230, 0, 0)
+OTHER_RGB = (220, 180, 40)
+MAX_CANDIDATES_SHOWN = 8
 
 
 def _wxyz(rotation: np.ndarray) -> np.ndarray:
@@ -36,11 +40,20 @@ def _wxyz(rotation: np.ndarray) -> np.ndarray:
 class ArmView:
     """Owns the viser server and its display thread."""
 
-    def __init__(self, publisher: Publisher, fov_y_rad: float, aspect: float) -> None:
+    def __init__(
+        self,
+        publisher: Publisher,
+        intrinsics: CameraIntrinsics,
+        apple_radius_m: float = 0.038,
+    ) -> None:
         import viser
         from viser.extras import ViserUrdf
 
         self._publisher = publisher
+        self._intrinsics = intrinsics
+        self._apple_radius_m = apple_radius_m
+        fov_y_rad = float(np.radians(intrinsics.fov_deg[1]))
+        aspect = intrinsics.width_px / intrinsics.height_px
         self.server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
         self.server.gui.configure_theme(show_share_button=False)
         self._urdf = ViserUrdf(self.server, load_display_model(), root_node_name="/mico")
@@ -52,7 +65,19 @@ class ArmView:
         self._ghost = scene.add_camera_frustum(
             "/desired", fov=fov_y_rad, aspect=aspect, scale=0.06, color=GHOST_RGB, visible=False
         )
-        self._apple = scene.add_icosphere("/apple", radius=0.038, color=TARGET_RGB, visible=False)
+        self._apple = scene.add_icosphere(
+            "/apple", radius=apple_radius_m, color=TARGET_RGB, visible=False
+        )
+        self._others = [
+            scene.add_icosphere(
+                f"/candidates/{i}",
+                radius=apple_radius_m,
+                color=OTHER_RGB,
+                opacity=0.6,
+                visible=False,
+            )
+            for i in range(MAX_CANDIDATES_SHOWN)
+        ]
         self._trail_points: deque = deque(maxlen=TRAIL_POINTS)
         self._trail = None
         self._running = threading.Event()
@@ -135,4 +160,31 @@ class ArmView:
             self._ghost.wxyz = _wxyz(
                 look_at_rotation(np.asarray(apple) - np.asarray(goal), -T[:3, 1])
             )
+        self._show_candidates(snapshot, T)
         self.updates += 1
+
+    def _show_candidates(self, snapshot, T_base_cam: np.ndarray) -> None:
+        """The other apples: each candidate circle placed in 3-D by the depth its image size
+        gives for an apple of the configured radius (the paper's depth from the diameter)."""
+        shown = 0
+        for candidate in snapshot.candidates[:MAX_CANDIDATES_SHOWN]:
+            features = np.concatenate(
+                [
+                    self._intrinsics.to_normalised(np.array([candidate.x_px, candidate.y_px])),
+                    self._intrinsics.moments_to_normalised(
+                        candidate.r_px**2 / 4, 0.0, candidate.r_px**2 / 4
+                    ),
+                ]
+            )
+            centre = transform_points(
+                T_base_cam, sphere_center_from_features(features, self._apple_radius_m)
+            )
+            target = snapshot.apple_center_base_m
+            if target is not None and np.linalg.norm(centre - np.asarray(target)) < 0.03:
+                continue
+            handle = self._others[shown]
+            handle.position = centre
+            handle.visible = True
+            shown += 1
+        for handle in self._others[shown:]:
+            handle.visible = False
