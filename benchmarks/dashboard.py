@@ -23,19 +23,10 @@ import numpy as np
 from playwright.sync_api import sync_playwright
 from rich.console import Console
 
-from server.api.app import ServerSettings, free_port, serve_in_background
+from server.api.app import ServerSettings
 from server.bench_render import machine_info
 from server.runtime.host import HostSettings
-
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from server.testing import CHROMIUM_ARGS, free_port, serve_in_background
 
 
 def measure_once(browser, base: str, token: str, seconds: float) -> dict:
@@ -76,7 +67,7 @@ def main() -> None:
         serve_in_background(settings) as (base, tokens, _),
         sync_playwright() as playwright,
     ):
-        browser = playwright.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
+        browser = playwright.chromium.launch(executable_path=chromium, args=list(CHROMIUM_ARGS))
         runs = [
             measure_once(browser, base, tokens["operator"], args.seconds)
             for _ in range(args.repeats)

@@ -24,10 +24,11 @@ import numpy as np
 import websockets
 from rich.console import Console
 
-from server.api.app import ServerSettings, free_port, serve_in_background
+from server.api.app import ServerSettings
 from server.bench_render import machine_info
 from server.runtime.host import HostSettings
 from server.runtime.loop import CONTROL_PERIOD_S
+from server.testing import free_port, serve_in_background
 
 
 def _periods_stats(periods_s: list[float]) -> dict:

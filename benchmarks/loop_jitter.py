@@ -26,14 +26,11 @@ from server.hardware.mico_description import urdf_xml
 from server.hardware.simulation import build_rig
 from server.runtime.loop import (
     CONTROL_PERIOD_S,
-    LoopConfig,
     RealtimeRunner,
-    ServoLoop,
     StartJob,
 )
 from server.scenario import load_world
-from server.servo_run import RunOptions, job_for
-from server.track_run import detector_config_for
+from server.servo_run import RunOptions, job_for, loop_on_rig
 
 
 def main() -> None:
@@ -46,15 +43,7 @@ def main() -> None:
     world = load_world(args.scenario, kinematics)
     clock = WallClock()
     rig = build_rig(world, kinematics, clock)
-    loop = ServoLoop(
-        rig.kinematics,
-        rig.arm,
-        rig.camera,
-        clock,
-        world.intrinsics,
-        detector_config_for(world),
-        LoopConfig(camera_fps=world.scenario.camera.fps, vision_latency_s=0.0),
-    )
+    loop = loop_on_rig(rig, vision_latency_s=0.0)
     runner = RealtimeRunner(loop)
     runner.start()
     loop.submit(StartJob(job_for(world, RunOptions())))

@@ -199,6 +199,26 @@ def _listed(array: np.ndarray | None) -> list | None:
     return None if array is None else [float(v) for v in array]
 
 
+def loop_on_rig(rig, **loop_options) -> ServoLoop:
+    """The servo loop over a simulated rig, configured from its scenario (camera rate, the
+    tracker's seed); ``loop_options`` override LoopConfig fields."""
+    world = rig.world
+    config = LoopConfig(
+        tracker=TrackerConfig(seed=world.scenario.seed),
+        camera_fps=world.scenario.camera.fps,
+        **loop_options,
+    )
+    return ServoLoop(
+        rig.kinematics,
+        rig.arm,
+        rig.camera,
+        rig.clock,
+        world.intrinsics,
+        detector_config_for(world),
+        config,
+    )
+
+
 def job_for(world: SimWorld, options: RunOptions) -> JobSpec:
     """The job a scenario asks for: its target near the expected image point, its inspection
     normal and distance, the apple's diameter as the planner knows it."""
@@ -233,20 +253,10 @@ def run_servo(
     options = options or RunOptions()
     clock = ManualClock()
     rig = build_rig(world, kinematics, clock)
-    loop_config = LoopConfig(
+    loop = loop_on_rig(
+        rig,
         controller=options.controller,
-        tracker=TrackerConfig(seed=world.scenario.seed),
         command_space=options.command_space,
-        camera_fps=world.scenario.camera.fps,
-    )
-    loop = ServoLoop(
-        rig.kinematics,
-        rig.arm,
-        rig.camera,
-        clock,
-        world.intrinsics,
-        detector_config_for(world),
-        loop_config,
     )
     scorer = _Scorer(world, rig, loop)
     loop.on_tick, loop.on_frame = scorer.on_tick, scorer.on_frame

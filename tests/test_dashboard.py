@@ -16,21 +16,12 @@ from pathlib import Path
 import httpx
 import pytest
 
-from server.api.app import ServerSettings, free_port, serve_in_background
+from server.api.app import ServerSettings
 from server.runtime.host import HostSettings
+from server.testing import CHROMIUM_ARGS, free_port, serve_in_background
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--enable-unsafe-swiftshader",
-]
 
 if CHROMIUM is None:
     if os.environ.get("CI") == "true":
@@ -63,7 +54,7 @@ def live(tmp_path_factory):
 @pytest.fixture(scope="module")
 def browser():
     with sync_api.sync_playwright() as playwright:
-        launched = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        launched = playwright.chromium.launch(executable_path=CHROMIUM, args=list(CHROMIUM_ARGS))
         yield launched
         launched.close()
 

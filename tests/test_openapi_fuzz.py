@@ -9,8 +9,9 @@ from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import response_schema_conformance
 
-from server.api.app import ServerSettings, free_port, serve_in_background
+from server.api.app import ServerSettings
 from server.runtime.host import HostSettings
+from server.testing import free_port, serve_in_background
 
 STREAMING = ("/api/v1/video.mjpeg",)
 """Endpoints that never end (the video): fuzzing them would wait forever."""

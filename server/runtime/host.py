@@ -24,7 +24,7 @@ from server.clock import WallClock
 from server.engine.controller import ControllerConfig
 from server.engine.kinematics import MicoKinematics
 from server.engine.planning import AppleModel
-from server.engine.tracker import TrackerConfig, TrackResult
+from server.engine.tracker import TrackResult
 from server.hardware.mico_description import urdf_xml
 from server.hardware.protocols import Frame
 from server.hardware.simulation import build_rig
@@ -33,18 +33,16 @@ from server.runtime.loop import (
     CancelJob,
     Confirm,
     JobSpec,
-    LoopConfig,
     PickPoint,
     RealtimeRunner,
     SelectCandidate,
-    ServoLoop,
     StartJob,
     TickRecord,
 )
 from server.runtime.snapshot import ACTIVE_STATES, EngineState, Snapshot
 from server.scenario import load_world
+from server.servo_run import loop_on_rig
 from server.store import Store
-from server.track_run import detector_config_for
 
 MOVING_STATES = frozenset({EngineState.MOVING_TO_VIEW, EngineState.SERVOING, EngineState.CONVERGED})
 """States in which the arm moves on the lease holder's behalf (the deadman applies)."""
@@ -203,19 +201,7 @@ class EngineHost:
         self.world = load_world(settings.scenario, self.kinematics)
         self.clock = WallClock()
         self.rig = build_rig(self.world, self.kinematics, self.clock)
-        self.loop = ServoLoop(
-            self.rig.kinematics,
-            self.rig.arm,
-            self.rig.camera,
-            self.clock,
-            self.world.intrinsics,
-            detector_config_for(self.world),
-            LoopConfig(
-                controller=settings.controller,
-                tracker=TrackerConfig(seed=self.world.scenario.seed),
-                camera_fps=self.world.scenario.camera.fps,
-            ),
-        )
+        self.loop = loop_on_rig(self.rig, controller=settings.controller)
         self.loop.on_tick = self._on_tick
         self.loop.on_frame = self._on_frame
         self.loop.on_capture = self._on_capture
