@@ -24,7 +24,8 @@ router = APIRouter(tags=["streams"])
 
 STREAM_PERIOD_S = 0.04
 """Snapshots at 25 Hz (the issue asks for at least 20)."""
-FRAME_POLL_S = 0.005
+FRAME_WAIT_S = 0.5
+"""A viewer re-checks at least this often even without a signal (s)."""
 BOUNDARY = "frame"
 
 
@@ -59,6 +60,24 @@ async def stream(websocket: WebSocket) -> None:
         receiver.cancel()
 
 
+def _shared_status(app, snapshot) -> str:
+    """The status of a snapshot as JSON, built once and shared by every viewer (twenty viewers
+    at 25 Hz would otherwise build five hundred documents a second, all the same)."""
+    cached = getattr(app.state, "status_cache", None)
+    if cached is not None and cached[0] == snapshot.seq:
+        return cached[1]
+    text = status_of(app.state.host, snapshot).model_dump_json()
+    app.state.status_cache = (snapshot.seq, text)
+    return text
+
+
+def _encode(seq: int, message: dict) -> str:
+    """One stream message; a snapshot's status is already JSON and is spliced in as it is."""
+    if message["type"] == "snapshot":
+        return f'{{"seq": {seq}, "type": "snapshot", "status": {message["status"]}}}'
+    return json.dumps({"seq": seq, **message})
+
+
 async def _send_loop(websocket: WebSocket, host: EngineHost) -> None:
     message_seq = 0
     last_snapshot = event_seq = 0
@@ -68,7 +87,7 @@ async def _send_loop(websocket: WebSocket, host: EngineHost) -> None:
         snapshot = host.snapshot()
         if snapshot is not None and snapshot.seq != last_snapshot:
             last_snapshot = snapshot.seq
-            batch.append({"type": "snapshot", "status": status_of(host, snapshot).model_dump()})
+            batch.append({"type": "snapshot", "status": _shared_status(websocket.app, snapshot)})
         for event in host.events_since(event_seq):
             event_seq = event["seq"]
             batch.append({"type": "event", "event": event})
@@ -89,7 +108,7 @@ async def _send_loop(websocket: WebSocket, host: EngineHost) -> None:
             )
         for message in batch:
             message_seq += 1
-            await websocket.send_text(json.dumps({"seq": message_seq, **message}))
+            await websocket.send_text(_encode(message_seq, message))
         await asyncio.sleep(STREAM_PERIOD_S)
 
 
@@ -112,12 +131,32 @@ async def _receive(websocket: WebSocket, host: EngineHost, principal: Principal)
         return
 
 
-async def _next_frame(host: EngineHost, after_seq: int) -> EncodedFrame:
+def _frame_signal(app) -> asyncio.Event:
+    """An event set on every new camera frame, on this event loop: viewers wait on it rather
+    than poll (twenty viewers polling every few ms starve the vision thread of the GIL)."""
+    signal = getattr(app.state, "frame_signal", None)
+    if signal is None:
+        signal = asyncio.Event()
+        event_loop = asyncio.get_running_loop()
+        app.state.frame_signal = signal
+
+        def on_frame() -> None:
+            event_loop.call_soon_threadsafe(signal.set)
+
+        app.state.host.add_frame_listener(on_frame)
+    return signal
+
+
+async def _next_frame(app, after_seq: int) -> EncodedFrame:
+    host: EngineHost = app.state.host
+    signal = _frame_signal(app)
     while True:
         frame = host.latest_frame()
         if frame is not None and frame.seq > after_seq:
             return frame
-        await asyncio.sleep(FRAME_POLL_S)
+        signal.clear()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(signal.wait(), FRAME_WAIT_S)
 
 
 @router.get(
@@ -131,12 +170,11 @@ async def video_mjpeg(request: Request) -> StreamingResponse:
     principal = current_principal(request)
     if not principal.may("read"):
         raise HTTPException(403, f"role {principal.role} may not read")
-    host: EngineHost = request.app.state.host
 
     async def parts():
         last = 0
         while not await request.is_disconnected():
-            frame = await _next_frame(host, last)
+            frame = await _next_frame(request.app, last)
             last = frame.seq
             header = (
                 f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(frame.jpeg)}"
@@ -158,11 +196,10 @@ async def video_websocket(websocket: WebSocket) -> None:
     """Camera frames as binary WebSocket messages (see :func:`pack_frame`), latest-wins."""
     if await _authorised_websocket(websocket) is None:
         return
-    host: EngineHost = websocket.app.state.host
     last = 0
     try:
         while True:
-            frame = await _next_frame(host, last)
+            frame = await _next_frame(websocket.app, last)
             last = frame.seq
             await websocket.send_bytes(pack_frame(frame))
     except (WebSocketDisconnect, RuntimeError):

@@ -14,6 +14,7 @@ import json
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -217,7 +218,7 @@ class EngineHost:
         self._lock = threading.Lock()
         self._frame: Frame | None = None
         self._encoded: EncodedFrame | None = None
-        self._frame_event = threading.Condition()
+        self._frame_listeners: list[Callable[[], None]] = []
         self._recorder: _RunRecorder | None = None
         self._job_id: str | None = None
         self._last_state: EngineState | None = None
@@ -276,15 +277,6 @@ class EngineHost:
             if self._encoded is None or self._encoded.seq < encoded.seq:
                 self._encoded = encoded
         return encoded
-
-    def wait_frame(self, after_seq: int, timeout_s: float) -> EncodedFrame | None:
-        """Block until a frame newer than after_seq exists (or the timeout); the newest."""
-        with self._frame_event:
-            self._frame_event.wait_for(
-                lambda: self._frame is not None and self._frame.seq > after_seq, timeout_s
-            )
-        encoded = self.latest_frame()
-        return encoded if encoded is not None and encoded.seq > after_seq else None
 
     def frame_age_s(self) -> float | None:
         """Seconds since the last camera frame was captured."""
@@ -409,12 +401,18 @@ class EngineHost:
         if recorder is not None:
             recorder.on_tick(tick)
 
+    def add_frame_listener(self, listener: Callable[[], None]) -> None:
+        """Call ``listener()`` (from the vision thread: keep it tiny) on every new frame."""
+        with self._lock:
+            self._frame_listeners.append(listener)
+
     def _on_capture(self, frame: Frame) -> None:
         """Viewers get the frame before tracking: video latency does not wait for vision."""
         with self._lock:
             self._frame = frame
-        with self._frame_event:
-            self._frame_event.notify_all()
+            listeners = list(self._frame_listeners)
+        for listener in listeners:
+            listener()
 
     def _on_frame(self, frame: Frame, result: TrackResult) -> None:
         recorder = self._recorder
