@@ -92,6 +92,7 @@ class _Scorer:
         self._true_center_base = world.target.center_m.copy()
         self.key_frames: list[KeyFrame] = []
         self._first_tracked = False
+        self._last_frame: tuple[Frame, TrackResult] | None = None
 
     def on_frame(self, frame: Frame, result: TrackResult) -> None:
         self.frames += 1
@@ -113,10 +114,8 @@ class _Scorer:
         self._last_frame = (frame, result)
 
     def _keep(self, label: str, frame: Frame, result: TrackResult) -> None:
-        desired = self.loop.publisher.latest()
-        desired_px = None if desired is None else desired.desired_features_px
-        if desired_px is None and self.loop.desired_ellipse_px() is not None:
-            desired_px = self.loop.desired_ellipse_px().features()
+        snapshot = self.loop.publisher.latest()
+        desired_px = None if snapshot is None else snapshot.desired_features_px
         self.key_frames.append(
             KeyFrame(
                 label,
@@ -128,7 +127,7 @@ class _Scorer:
         )
 
     def keep_last(self, label: str) -> None:
-        if getattr(self, "_last_frame", None) is not None:
+        if self._last_frame is not None:
             self._keep(label, *self._last_frame)
 
     def on_tick(self, tick: TickRecord) -> None:

@@ -81,7 +81,8 @@ def _encode(seq: int, message: dict) -> str:
 async def _send_loop(websocket: WebSocket, host: EngineHost) -> None:
     message_seq = 0
     last_snapshot = event_seq = 0
-    log_seq = host.loop.publisher.log_entries()[-1].seq if host.loop.publisher.log_entries() else 0
+    existing = host.loop.publisher.log_entries()
+    log_seq = existing[-1].seq if existing else 0
     while True:
         batch = []
         snapshot = host.snapshot()

@@ -366,11 +366,6 @@ class ConvergenceMonitor:
             self._since_s = t_s
         return t_s - self._since_s >= self.settle_s
 
-    @property
-    def below_since_s(self) -> float | None:
-        """When the error last went below the threshold (s), or None if it is above."""
-        return self._since_s
-
     def reset(self) -> None:
         """Forget the history (a new job, or the target was lost)."""
         self._since_s = None

@@ -93,6 +93,7 @@ class _RunRecorder:
         self._tick_count = itertools.count()
         self._frame_count = itertools.count()
         self._lock = threading.Lock()
+        self._last: tuple[Frame, dict] | None = None
         directory.mkdir(parents=True, exist_ok=True)
 
     def on_tick(self, tick: TickRecord) -> None:
@@ -128,7 +129,7 @@ class _RunRecorder:
     def mark(self, label: str) -> None:
         """Keep the latest frame as a key frame (e.g. "converged", "final")."""
         with self._lock:
-            last = getattr(self, "_last", None)
+            last = self._last
         if last is None or label in self.key_frames:
             return
         frame, entry = last
@@ -296,11 +297,8 @@ class EngineHost:
         self.loop.stop(reason)
 
     def start_job(self, request: dict, owner: str, idempotency_key: str | None) -> dict:
-        """Start a servo job (request as the API's JobRequest dict); the stored job."""
-        if idempotency_key:
-            existing = self.store.job_by_idempotency_key(idempotency_key)
-            if existing is not None:
-                return existing
+        """Start a servo job (request as the API's JobRequest dict); the stored job. A retry
+        with the same Idempotency-Key is answered by the route before it gets here."""
         snapshot = self.snapshot()
         state = snapshot.state if snapshot is not None else EngineState.IDLE
         if state in ACTIVE_STATES and state is not EngineState.CONVERGED:

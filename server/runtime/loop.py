@@ -38,7 +38,6 @@ from server.engine.controller import (
     desired_features,
 )
 from server.engine.detector import Candidate, DetectorConfig
-from server.engine.features import ellipse_from_features
 from server.engine.kinematics import MicoKinematics
 from server.engine.planning import AppleModel, joint_move_rates_deg_s, solve_ik, view_pose
 from server.engine.tracker import AppleTracker, TrackerConfig, TrackerState, TrackResult
@@ -229,7 +228,6 @@ class ServoLoop:
         self._last_output: ControlOutput | None = None
         self._last_v_cam = np.zeros(6)
         self._last_v_base = np.zeros(6)
-        self._jobs_done: dict[str, EngineState] = {}
         self.tracker = self._new_tracker(
             self.config.controller.apple_diameter_m, self.config.idle_view_distance_m, False
         )
@@ -586,8 +584,6 @@ class ServoLoop:
         self._last_v_cam, self._last_v_base = np.zeros(6), np.zeros(6)
         if self.state in ACTIVE_STATES:
             self._set_state(now, state, reason, level="WARNING")
-            if self._job is not None:
-                self._jobs_done[self._job.spec.job_id] = state
         else:
             self._log("INFO", f"arm stopped ({reason})")
 
@@ -695,17 +691,6 @@ class ServoLoop:
             joints_rad=arm_state.joints_rad.copy(),
             lifted=bool(output is not None and output.lifted),
         )
-
-    def observed_ellipse_px(self):
-        """The tracked ellipse of the latest visible result (px), or None."""
-        result = self._result
-        return None if result is None else result.ellipse_px
-
-    def desired_ellipse_px(self):
-        """The desired ellipse (px) of the current job, or None."""
-        if self._job is None:
-            return None
-        return ellipse_from_features(self._to_px(desired_features(self._job.controller)))
 
 
 def _raise_thread_priority() -> bool:
