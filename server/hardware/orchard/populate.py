@@ -65,13 +65,23 @@ CLEAR_VIEW_MARGIN_M = 0.015
 """Default widening (m) of the kept-clear viewing cone around the target apple."""
 MAX_ATTEMPTS = 200
 
-OCCLUDER_LENGTH_RANGE_M = (0.075, 0.10)
+OCCLUDER_LENGTH_RANGE_M = (0.09, 0.12)
+"""The occluder is a large leaf (apple leaves grow to 12 cm x 6 cm): hiding most of an apple's
+outline from close in front of it takes one."""
+OCCLUDER_WIDTH_RANGE_M = (0.04, 0.06)
 OCCLUDER_MIN_GAP_M = 0.01
 """The occluding leaf stays at least this far (m) in front of the target apple's surface."""
 OCCLUDER_MAX_TILT_RAD = 0.35
 OCCLUDER_MIN_CAMERA_DISTANCE_M = 0.05
-OCCLUDER_DEPTH_SHRINK = 0.85
-"""Each failed depth moves the occluder this factor closer to the camera (it then looks bigger)."""
+OCCLUDER_DEPTH_STEP_M = 0.01
+"""Each depth at which no slide hides enough moves the occluder this far (m) towards the camera,
+where it looks bigger."""
+OCCLUDER_SLIDE_SAMPLES = 17
+"""Sideways slides tried at each depth to find the one hiding most of the outline: centred on the
+apple a blade hides its middle, not its rim."""
+OCCLUDER_MAX_MIDRIB_TWIST_RAD = 0.3
+"""The occluder's midrib lies within this angle of the rim's tangent, so the blade's long edge
+runs along the outline it hides."""
 OCCLUDER_TOLERANCE = 0.01
 """Share of the outline by which the centred blade must overshoot the requested fraction."""
 OCCLUDER_BISECTION_STEPS = 40
@@ -475,18 +485,23 @@ def place_occluder(
 
     With the scene at rest and the camera at ``T_base_cam``, adding the returned leaf makes
     ``compute_truth(...).apple(target_id).visible_fraction`` equal 1 - fraction (to within the
-    boundary sampling, 1 / n_boundary_points). The blade faces the camera (tilted a little), its
-    plane stays at least 1 cm in front of the apple, and it is slid sideways by bisection until
-    the fraction is met; when a blade close to the apple is too small to hide that much, it is
-    moved towards the camera, where it looks bigger.
+    boundary sampling, 1 / n_boundary_points). The blade faces the camera (tilted a little), lies
+    across the apple's rim (its midrib near the tangent), and hangs as close in front of the apple
+    as it can: its plane at least 1 cm from the apple, grown to the largest leaf and then moved
+    towards the camera 1 cm at a time only while no sideways slide hides that much. A leaf on the apple is what hides fruit in a canopy;
+    one far in front of it would cover the whole apple as the camera approaches (and stand in the
+    camera's way), which is not the partial occlusion a scenario asks for.
     """
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction must be in [0, 1], got {fraction}")
     target = scene.apple(target_id)
     wanted_visible = 1.0 - fraction
-    occluder = _OccluderGeometry.draw(target, T_base_cam, seed, leaf_id)
+    drawn = _OccluderGeometry.draw(target, T_base_cam, seed, leaf_id)
+    largest = dataclasses.replace(
+        drawn, length_m=OCCLUDER_LENGTH_RANGE_M[1], width_m=OCCLUDER_WIDTH_RANGE_M[1]
+    )
 
-    def visible(depth_m: float, slide_m: float) -> float:
+    def visible(occluder: _OccluderGeometry, depth_m: float, slide_m: float) -> float:
         leaf = occluder.leaf(depth_m, slide_m)
         with_leaf = dataclasses.replace(scene, leaves=(*scene.leaves, leaf))
         truth = compute_truth(
@@ -494,28 +509,48 @@ def place_occluder(
         )
         return truth.apple(target_id).visible_fraction
 
-    depth_m = occluder.farthest_depth_m
-    if visible(depth_m, occluder.clear_slide_m(depth_m)) < wanted_visible - OCCLUDER_TOLERANCE:
+    def most_hiding_slide(occluder: _OccluderGeometry, depth_m: float) -> tuple[float, float]:
+        slides = np.linspace(0.0, occluder.clear_slide_m(depth_m), OCCLUDER_SLIDE_SAMPLES)
+        shown = [visible(occluder, depth_m, slide) for slide in slides]
+        return float(slides[int(np.argmin(shown))]), min(shown)
+
+    depth_m = drawn.farthest_depth_m
+    if visible(drawn, depth_m, drawn.clear_slide_m(depth_m)) < wanted_visible - OCCLUDER_TOLERANCE:
         raise ValueError(f"apple {target_id} is already more than {fraction:.2f} hidden")
-    while visible(depth_m, 0.0) > max(wanted_visible - OCCLUDER_TOLERANCE, 0.0):
-        depth_m *= OCCLUDER_DEPTH_SHRINK
+    enough = max(wanted_visible - OCCLUDER_TOLERANCE, 0.0)
+    while True:
+        placed = None
+        for occluder in (drawn, largest):
+            slide_m, shown = most_hiding_slide(occluder, depth_m)
+            if shown <= enough:
+                placed = occluder
+                break
+        if placed is not None:
+            break
+        depth_m -= OCCLUDER_DEPTH_STEP_M
         if depth_m < OCCLUDER_MIN_CAMERA_DISTANCE_M:
             raise ValueError(f"no leaf can hide {fraction:.2f} of apple {target_id} from here")
     slide_m = _bisect_slide(
-        lambda slide: visible(depth_m, slide),
-        occluder.clear_slide_m(depth_m),
+        lambda slide: visible(placed, depth_m, slide),
+        slide_m,
+        placed.clear_slide_m(depth_m),
         wanted_visible,
         0.5 / n_boundary_points,
     )
-    return occluder.leaf(depth_m, slide_m)
+    return placed.leaf(depth_m, slide_m)
 
 
 def _bisect_slide(
-    visible_at: Callable[[float], float], clear_slide_m: float, wanted: float, resolution: float
+    visible_at: Callable[[float], float],
+    covered_slide_m: float,
+    clear_slide_m: float,
+    wanted: float,
+    resolution: float,
 ) -> float:
-    """The slide (m) in [0, clear_slide_m] whose visible fraction is nearest ``wanted``, found by
-    bisection: the fraction grows as the blade slides off the apple (0 = centred on it)."""
-    covered, clear = 0.0, clear_slide_m
+    """The slide (m) between the most-hiding slide and the clear one whose visible fraction is
+    nearest ``wanted``, found by bisection: on that stretch the fraction grows as the blade slides
+    off the apple."""
+    covered, clear = covered_slide_m, clear_slide_m
     best_slide, best_error = covered, abs(visible_at(covered) - wanted)
     for _ in range(OCCLUDER_BISECTION_STEPS):
         slide = 0.5 * (covered + clear)
@@ -570,9 +605,14 @@ class _OccluderGeometry:
             sight=sight,
             slide_direction=slide_direction,
             normal=normal,
-            midrib=rotation_from_axis_angle(normal, rng.uniform(0.0, np.pi)) @ slide_direction,
+            midrib=rotation_from_axis_angle(
+                normal,
+                0.5 * np.pi
+                + rng.uniform(-OCCLUDER_MAX_MIDRIB_TWIST_RAD, OCCLUDER_MAX_MIDRIB_TWIST_RAD),
+            )
+            @ slide_direction,
             length_m=float(length),
-            width_m=float(np.clip(0.5 * length, *LEAF_WIDTH_RANGE_M)),
+            width_m=float(np.clip(0.5 * length, *OCCLUDER_WIDTH_RANGE_M)),
             target_distance_m=float(np.linalg.norm(offset)),
             target_radius_m=float(target.radius_m),
             leaf_id=leaf_id,
