@@ -488,9 +488,10 @@ def place_occluder(
     boundary sampling, 1 / n_boundary_points). The blade faces the camera (tilted a little), lies
     across the apple's rim (its midrib near the tangent), and hangs as close in front of the apple
     as it can: its plane at least 1 cm from the apple, grown to the largest leaf and then moved
-    towards the camera 1 cm at a time only while no sideways slide hides that much. A leaf on the apple is what hides fruit in a canopy;
-    one far in front of it would cover the whole apple as the camera approaches (and stand in the
-    camera's way), which is not the partial occlusion a scenario asks for.
+    towards the camera 1 cm at a time only while no sideways slide hides that much. A leaf on the
+    apple is what hides fruit in a canopy; one far in front of it would cover the whole apple as
+    the camera approaches (and stand in the camera's way), which is not the partial occlusion a
+    scenario asks for.
     """
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction must be in [0, 1], got {fraction}")
