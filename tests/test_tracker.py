@@ -153,3 +153,45 @@ def test_bad_frames_give_lost_with_a_reason(frame, reason: str) -> None:
 def test_nan_intrinsics_are_refused() -> None:
     with pytest.raises(ValueError, match="finite"):
         CameraIntrinsics(fx_px=float("nan"))
+
+
+def bark_background(seed: int) -> np.ndarray:
+    """A 640 x 480 frame of warm-grey bark texture: warm enough in colour to pass the generic
+    fruit membership (as real and rendered bark is), with grain noise."""
+    rng = np.random.default_rng(seed)
+    grain = cv2.resize(
+        rng.normal(0.0, 1.0, (120, 40)).astype(np.float32), (640, 480), cv2.INTER_CUBIC
+    )
+    image = np.empty((480, 640, 3), np.float32)
+    for channel, mean in enumerate((100.0, 113.0, 133.0)):
+        image[..., channel] = mean + 12.0 * grain + rng.normal(0.0, 4.0, (480, 640))
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def test_an_apple_in_front_of_warm_bark_keeps_its_own_outline() -> None:
+    """A yellow apple in front of a trunk (warm-grey bark with grain): once the apple's skin is
+    learned the bark no longer merges with it and the fit stays on the drawn disc (the oracle),
+    several times closer than without the skin model (fraction 0)."""
+    yellow_bgr = (40, 200, 225)
+    x, y, r = 322.4, 236.8, 70.0
+
+    def frame(k: int) -> np.ndarray:
+        image = bark_background(4 + k)
+        centre = (round(x * 16), round(y * 16))
+        cv2.circle(image, centre, round(r * 16), yellow_bgr, -1, cv2.LINE_AA, 4)
+        return image
+
+    def centre_errors(fraction: float) -> list[float]:
+        tracker = make_tracker(skin_saturation_fraction=fraction)
+        tracker.restart(x, y, r)
+        errors = []
+        for k in range(10):
+            result = tracker.process(frame(k), k / 30.0)
+            if result.tracked:
+                e = result.ellipse_px
+                errors.append(float(np.hypot(e.xc - x, e.yc - y)))
+        return errors
+
+    with_skin, without_skin = centre_errors(0.35), centre_errors(0.0)
+    assert len(with_skin) >= 8 and max(with_skin[-5:]) < 0.05
+    assert np.median(without_skin) > 3.0 * np.median(with_skin)

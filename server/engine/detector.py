@@ -170,10 +170,15 @@ def projected_radius_range_px(
 def warm_chroma(image_bgr: np.ndarray) -> np.ndarray:
     """Lab a* and b* projected on the `WARM_HUE_AXIS_DEG` axis (Lab units, float32)."""
     lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB)
-    a_star = lab[..., 1].astype(np.float32) - 128.0
-    b_star = lab[..., 2].astype(np.float32) - 128.0
+    return warm_chroma_of(
+        lab[..., 1].astype(np.float32) - 128.0, lab[..., 2].astype(np.float32) - 128.0
+    )
+
+
+def warm_chroma_of(a_star: np.ndarray, b_star: np.ndarray) -> np.ndarray:
+    """Lab a* and b* (float32 planes) projected on the `WARM_HUE_AXIS_DEG` axis."""
     axis = math.radians(WARM_HUE_AXIS_DEG)
-    return a_star * math.cos(axis) + b_star * math.sin(axis)
+    return a_star * np.float32(math.cos(axis)) + b_star * np.float32(math.sin(axis))
 
 
 def fruit_probability(image_bgr: np.ndarray) -> np.ndarray:
@@ -184,7 +189,12 @@ def fruit_probability(image_bgr: np.ndarray) -> np.ndarray:
     sunlit side and the saturated shaded side of the skin both saturate near 1, so the only
     strong edges left are the apple's outline against leaves, sky and bark.
     """
-    ramp = (warm_chroma(image_bgr) - FRUIT_CHROMA_LAB) / FRUIT_CHROMA_SOFTNESS_LAB
+    return fruit_probability_of_chroma(warm_chroma(image_bgr))
+
+
+def fruit_probability_of_chroma(warm_chroma_lab: np.ndarray) -> np.ndarray:
+    """`fruit_probability` of pixels given by their warm chroma (Lab units)."""
+    ramp = (warm_chroma_lab - FRUIT_CHROMA_LAB) / FRUIT_CHROMA_SOFTNESS_LAB
     return 1.0 / (1.0 + np.exp(-ramp))
 
 

@@ -29,7 +29,14 @@ import numpy as np
 
 from server.engine.camera import CameraIntrinsics
 from server.engine.decision import DecisionConfig, DecisionMatrix, Expectation, Selection
-from server.engine.detector import Candidate, DetectorConfig, detect_candidates, fruit_probability
+from server.engine.detector import (
+    Candidate,
+    DetectorConfig,
+    detect_candidates,
+    fruit_probability,
+    fruit_probability_of_chroma,
+    warm_chroma_of,
+)
 from server.engine.ellipse_fit import EllipseFit, RansacConfig, ransac_ellipse, refine_to_edges
 from server.engine.features import Ellipse
 
@@ -43,14 +50,72 @@ HUE_MARGIN_DEG = 15.0
 HUE_LEARNING_RATE = 0.2
 
 
+SATURATED_FRAME_MEAN_DN = 250.0
+SKIN_LIKENESS_SOFTNESS = 0.3
+"""Width of the likeness ramp as a share of its threshold (a soft edge, like the fruit
+membership's, so that sensor noise does not flip pixels)."""
+DARK_LIGHTNESS_LAB = 5.0
+"""Added to L* before dividing by it, so that noise in near-black pixels gives no saturation."""
+
+
+def lab_planes(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CIE L* (0-100), a* and b* of a BGR image (float32)."""
+    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
+    return lab[..., 0] * np.float32(100.0 / 255.0), lab[..., 1] - 128.0, lab[..., 2] - 128.0
+
+
 def hue_and_chroma(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lab hue angle (deg, in (-180, 180]) and chroma of every pixel of a BGR image."""
-    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
-    a_star, b_star = lab[..., 1] - 128.0, lab[..., 2] - 128.0
+    _, a_star, b_star = lab_planes(image_bgr)
     return np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
 
 
-SATURATED_FRAME_MEAN_DN = 250.0
+@dataclass(frozen=True)
+class SkinColour:
+    """The tracked apple's skin colour in CIE Lab: its mean hue (deg) and its median
+    saturation along that hue (chroma along the hue per unit of L*).
+
+    Saturation rather than chroma: shade scales an apple's chroma and lightness together, so
+    its shaded side keeps the saturation of its sunlit side, while bark, posts and dry grass,
+    warm enough to pass the generic fruit colour, have a fifth of it or less (a rendered
+    outdoor frame: yellow skin 0.8-0.96 from the 5th to the 95th percentile, trellis bark
+    0.08-0.22)."""
+
+    hue_deg: float
+    saturation: float
+
+    @classmethod
+    def of(cls, image_bgr: np.ndarray, mask: np.ndarray) -> SkinColour | None:
+        """The skin colour of the masked pixels of a BGR image (circular mean hue); None if
+        the mask is empty."""
+        lightness, a_star, b_star = (plane[mask] for plane in lab_planes(image_bgr))
+        if lightness.size == 0:
+            return None
+        mean = float(np.arctan2(b_star.sum(), a_star.sum()))
+        along = a_star * np.cos(mean) + b_star * np.sin(mean)
+        return cls(
+            float(np.degrees(mean)), float(np.median(along / (lightness + DARK_LIGHTNESS_LAB)))
+        )
+
+    def blended(self, other: SkinColour, rate: float) -> SkinColour:
+        """A running average moved ``rate`` of the way towards ``other``."""
+        difference = (other.hue_deg - self.hue_deg + 180.0) % 360.0 - 180.0
+        return SkinColour(
+            self.hue_deg + rate * difference,
+            (1 - rate) * self.saturation + rate * other.saturation,
+        )
+
+    def likeness(
+        self, lightness: np.ndarray, a_star: np.ndarray, b_star: np.ndarray, fraction: float
+    ) -> np.ndarray:
+        """Per pixel of the given Lab planes (see `lab_planes`), in [0, 1] (float32): a logistic
+        ramp of the saturation along this skin's hue, at ``fraction`` of the skin's."""
+        axis = np.radians(self.hue_deg)
+        along = a_star * np.float32(np.cos(axis)) + b_star * np.float32(np.sin(axis))
+        saturation = along / (lightness + np.float32(DARK_LIGHTNESS_LAB))
+        threshold = max(fraction * self.saturation, 1e-3)
+        ramp = np.clip((saturation - threshold) / (SKIN_LIKENESS_SOFTNESS * threshold), -30, 30)
+        return 1.0 / (1.0 + np.exp(-ramp))
 
 
 class TrackerState(enum.StrEnum):
@@ -91,6 +156,10 @@ class TrackerConfig:
     expected_min_support: float = 0.2
     """Visible outline fraction an apple fitted at the expected point needs (the whole-image
     search asks for the detector's min_boundary_support, 0.5)."""
+
+    skin_saturation_fraction: float = 0.35
+    """Once the target's skin colour is learned, a pixel counts as the target's only if its
+    saturation along the skin's hue is at least this share of the skin's (see SkinColour)."""
 
     decision_decay: float = 0.8
     five_dof: bool = False
@@ -199,6 +268,7 @@ class AppleTracker:
         self._settled = False
         """Whether the target's size is known from a fit (not only from a detection)."""
         self._hue_range_deg: tuple[float, float] | None = None
+        self._skin: SkinColour | None = None
         self._lost_target: Ellipse | None = None
         self._explicit = False
         self._candidates: tuple[Candidate, ...] = ()
@@ -367,6 +437,7 @@ class AppleTracker:
         self._pending = None
         self._settled = False
         self._hue_range_deg = None
+        self._skin = None
         self._lost_target = None
         self._set_state(TrackerState.TRACKING, reason)
 
@@ -385,7 +456,7 @@ class AppleTracker:
             return self._lose(t_s, roi, failure)
         assert fit is not None
         self._accept(fit, t_s)
-        self._learn_hue(image_bgr, fit.ellipse)
+        self._learn_skin(image_bgr, fit.ellipse)
         visible = self._visible_fraction(fit)
         features_px = ellipse_features_px(fit.ellipse, self.config.five_dof)
         reason = "tracking" if self.state is TrackerState.TRACKING else "re-acquired in the ROI"
@@ -469,7 +540,9 @@ class AppleTracker:
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
         membership = cv2.GaussianBlur(
-            fruit_probability(image_bgr[y0:y1, x0:x1]), (0, 0), self.config.membership_blur_px
+            self._target_membership(image_bgr[y0:y1, x0:x1]),
+            (0, 0),
+            self.config.membership_blur_px,
         )
         yy, xx = np.ogrid[y0:y1, x0:x1]
         distance = np.sqrt((xx - prior.xc) ** 2 + (yy - prior.yc) ** 2)
@@ -513,10 +586,22 @@ class AppleTracker:
         other_hue = (chroma[0] > MIN_CHROMA_FOR_HUE) & ((hue[0] < low) | (hue[0] > high))
         return points[~(fruit_like & other_hue)]
 
-    def _learn_hue(self, image_bgr: np.ndarray, ellipse: Ellipse) -> None:
-        """Follow the target's hue range (5th-95th percentile of its fruit-coloured pixels inside
-        the inner part of the fitted outline, widened by HUE_MARGIN_DEG) as a running average.
-        Only fruit-coloured pixels count: a leaf over the apple's middle is not its skin."""
+    def _target_membership(self, roi_bgr: np.ndarray) -> np.ndarray:
+        """Apple-colour membership of the ROI's pixels (float32 in [0, 1]); once the target's
+        skin is learned, also weighted by how close their saturation along the skin's hue
+        comes to the skin's (see ``skin_saturation_fraction``)."""
+        lightness, a_star, b_star = lab_planes(roi_bgr)
+        membership = fruit_probability_of_chroma(warm_chroma_of(a_star, b_star))
+        if self._skin is None:
+            return membership
+        fraction = self.config.skin_saturation_fraction
+        return membership * self._skin.likeness(lightness, a_star, b_star, fraction)
+
+    def _learn_skin(self, image_bgr: np.ndarray, ellipse: Ellipse) -> None:
+        """Follow the target's skin colour from the inner part of the fitted outline (a
+        running average): its hue range (5th-95th percentile, widened by HUE_MARGIN_DEG), its
+        mean hue and its median chroma along that hue. Only fruit-coloured pixels count: a leaf
+        over the apple's middle is not its skin."""
         radius = 0.7 * np.sqrt(ellipse.semi_major * ellipse.semi_minor)
         height, width = image_bgr.shape[:2]
         x0, x1 = int(max(0, ellipse.xc - radius)), int(min(width, ellipse.xc + radius + 1))
@@ -533,14 +618,18 @@ class AppleTracker:
             return
         low, high = np.percentile(coloured, [5.0, 95.0])
         observed = (float(low) - HUE_MARGIN_DEG, float(high) + HUE_MARGIN_DEG)
-        if self._hue_range_deg is None:
-            self._hue_range_deg = observed
-        else:
-            rate = HUE_LEARNING_RATE
-            self._hue_range_deg = (
-                (1 - rate) * self._hue_range_deg[0] + rate * observed[0],
-                (1 - rate) * self._hue_range_deg[1] + rate * observed[1],
-            )
+        seen = SkinColour.of(patch, skin)
+        if seen is None:
+            return
+        rate = HUE_LEARNING_RATE
+        if self._hue_range_deg is None or self._skin is None:
+            self._hue_range_deg, self._skin = observed, seen
+            return
+        self._hue_range_deg = (
+            (1 - rate) * self._hue_range_deg[0] + rate * observed[0],
+            (1 - rate) * self._hue_range_deg[1] + rate * observed[1],
+        )
+        self._skin = self._skin.blended(seen, rate)
 
     def _membership_threshold(
         self, membership: np.ndarray, distance: np.ndarray, prior: Ellipse
