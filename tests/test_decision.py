@@ -98,6 +98,26 @@ def test_expected_point_wins_over_a_neighbour_seen_more_often() -> None:
     raise AssertionError("no selection in 8 cycles")
 
 
+def test_a_highlight_inside_the_expected_apple_does_not_win() -> None:
+    """bottom-up seed 9's first frames: the expected apple and, inside its disc, its specular
+    highlight detected as a small circle. The highlight's narrow kernel pulls D's peak nearer
+    to itself than to the apple's centre, but both discs hold the peak and the apple ranks
+    first by c_s, so the apple is selected."""
+    matrix = DecisionMatrix(640, 480)
+    matrix.reset(Expectation(320.0, 240.0, 57.0))
+    apple, highlight = Circle(321.0, 241.0, 56.0), Circle(298.0, 270.0, 21.0)
+    others = [Circle(153.0, 364.0, 48.0), Circle(415.0, 393.0, 51.0)]
+    for _ in range(5):
+        selection = matrix.update([apple, highlight, *others])
+        if selection is not None:
+            break
+    assert selection is not None and selection.candidate == apple
+    peak_x, peak_y = selection.peak_x_px, selection.peak_y_px
+    to_highlight = np.hypot(peak_x - highlight.x_px, peak_y - highlight.y_px)
+    assert to_highlight < np.hypot(peak_x - apple.x_px, peak_y - apple.y_px)
+    assert to_highlight <= highlight.r_px
+
+
 def test_no_selection_when_the_peak_apple_is_missing_this_cycle() -> None:
     matrix = DecisionMatrix(640, 480)
     matrix.reset(Expectation(320.0, 240.0, 40.0))

@@ -145,8 +145,12 @@ class DecisionMatrix:
     def update(self, candidates: Sequence[CircleCandidate]) -> Selection | None:
         """One cycle: add the weighted kernels of the best candidates; select when max D > T.
 
-        The selected apple is the candidate of this cycle at D's peak (within its radius); when
-        the peak's apple was missed in this frame, the selection waits for the next cycle."""
+        The selected apple is the candidate of this cycle at D's peak (the peak within its
+        radius), the best-ranked one when several discs hold the peak: a small candidate
+        inside an apple (its specular highlight, a lit patch of its skin) pulls the peak
+        towards itself with its narrow kernel, but the apple matches the expectation better.
+        When the peak's apple was missed in this frame, the selection waits for the next
+        cycle."""
         ranked = self.ranked(candidates)
         self.cycles += 1
         for candidate, weight in zip(ranked, rank_weights(len(ranked)), strict=True):
@@ -154,10 +158,10 @@ class DecisionMatrix:
         peak_value, peak_x, peak_y = self.peak()
         if peak_value <= self.config.threshold or not ranked:
             return None
-        chosen = min(ranked, key=lambda c: np.hypot(c.x_px - peak_x, c.y_px - peak_y))
-        if np.hypot(chosen.x_px - peak_x, chosen.y_px - peak_y) > chosen.r_px:
+        at_peak = [c for c in ranked if np.hypot(c.x_px - peak_x, c.y_px - peak_y) <= c.r_px]
+        if not at_peak:
             return None
-        return Selection(chosen, peak_value, peak_x, peak_y, self.cycles)
+        return Selection(at_peak[0], peak_value, peak_x, peak_y, self.cycles)
 
     def reinforce(self, x_px: float, y_px: float, r_px: float, decay: float) -> None:
         """While tracking: fade the old evidence by ``decay`` and add a unit kernel at the target,
