@@ -152,6 +152,28 @@ def test_convergence_needs_the_settling_time():
     assert monitor.update(5e-5, 0.61)
 
 
+def test_convergence_also_needs_the_depth():
+    """A centred apple 15 cm short of the inspection distance meets the paper's 1e-4 (the
+    projection is the oracle); with the depth tolerance it does not count as converged, at the
+    inspection distance it does."""
+    config = ControllerConfig()
+    radius = config.apple_diameter_m / 2
+    short = compute_control(project_sphere(np.array([0.0, 0.0, 0.35]), radius), config)
+    at_goal = compute_control(project_sphere(np.array([0.0, 0.0, 0.2]), radius), config)
+    assert short.error_norm < config.convergence_threshold
+    assert short.depth_error_m == pytest.approx(0.15, abs=1e-9)
+    assert abs(at_goal.depth_error_m) < 1e-9
+    paper = ConvergenceMonitor(config.convergence_threshold, 0.3)
+    with_depth = ConvergenceMonitor(
+        config.convergence_threshold, 0.3, config.convergence_depth_tolerance_m
+    )
+    for t in (0.0, 0.4):
+        assert paper.update(short.error_norm, t, short.depth_error_m) is (t == 0.4)
+        assert not with_depth.update(short.error_norm, t, short.depth_error_m)
+    assert not with_depth.update(at_goal.error_norm, 0.5, at_goal.depth_error_m)
+    assert with_depth.update(at_goal.error_norm, 0.8, at_goal.depth_error_m)
+
+
 def test_bad_features_are_an_error():
     with pytest.raises(ValueError):
         compute_control(np.array([0.0, 0.0, np.nan, 0.0, 0.01]), ControllerConfig())

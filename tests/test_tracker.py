@@ -8,7 +8,12 @@ import pytest
 
 from server.engine.camera import CameraIntrinsics
 from server.engine.detector import Candidate, DetectorConfig
-from server.engine.ellipse_fit import RansacConfig, ransac_ellipse
+from server.engine.ellipse_fit import (
+    RansacConfig,
+    conic_from_points,
+    ellipse_to_conic,
+    ransac_ellipse,
+)
 from server.engine.features import Ellipse
 from server.engine.tracker import AppleTracker, TrackerConfig, TrackerState
 
@@ -53,6 +58,18 @@ def test_ransac_rejects_a_notch_and_a_leaf_edge() -> None:
     assert fit.ellipse.semi_major == pytest.approx(truth.semi_major, abs=0.3)
     assert fit.ellipse.semi_minor == pytest.approx(truth.semi_minor, abs=0.3)
     assert fit.inlier_ratio == pytest.approx(320 / 500, abs=0.03)
+
+
+def test_conic_through_five_points_of_an_ellipse_is_that_ellipse() -> None:
+    """The 5-point conics (batched minors) against the ellipse's own conic from its centre,
+    axes and angle (an independent construction), up to sign."""
+    truth = Ellipse(12.5, -4.0, 9.0, 5.5, 0.7)
+    rng = np.random.default_rng(5)
+    outline = truth.boundary(360)
+    samples = outline[np.array([rng.choice(360, 5, replace=False) for _ in range(20)])]
+    conics = conic_from_points(samples)
+    expected = ellipse_to_conic(truth)
+    assert np.abs(conics @ expected) == pytest.approx(np.ones(20), abs=1e-9)
 
 
 def test_ellipse_moments_match_pixel_moments() -> None:

@@ -109,6 +109,11 @@ class ControllerConfig:
     hold_tolerance_rad: float = 0.01
     convergence_threshold: float = 1e-4
     """The paper's criterion: sum of squared feature errors (normalised units)."""
+    convergence_depth_tolerance_m: float | None = 0.005
+    """Beyond the paper: converged also needs the estimated distance to the apple's centre
+    within this of the inspection distance (m; None: the paper's criterion alone). The five
+    features weigh depth only through the ellipse's moments, which are small numbers: a
+    centred 76 mm apple meets 1e-4 from 0.39 m when the inspection distance is 0.2 m."""
     settle_s: float = 0.3
     """The criterion must hold this long (s) to count as converged."""
     pinv_rcond: float = 1e-6
@@ -131,6 +136,9 @@ class ControllerConfig:
             raise ValueError("inspection_distance_m must exceed the apple's radius")
         if self.fixed_gain is not None and not (self.fixed_gain > 0):
             raise ValueError("fixed_gain must be positive")
+        tolerance = self.convergence_depth_tolerance_m
+        if tolerance is not None and not (math.isfinite(tolerance) and tolerance > 0):
+            raise ValueError(f"convergence_depth_tolerance_m must be positive, got {tolerance}")
 
 
 @dataclass(frozen=True)
@@ -151,6 +159,8 @@ class ControlOutput:
     saturated: bool
     center_cam_m: np.ndarray
     """Estimated apple centre (m, camera frame) from the features and d_A."""
+    depth_error_m: float
+    """Estimated distance to the apple's centre minus the inspection distance (m)."""
 
 
 def desired_features(config: ControllerConfig) -> np.ndarray:
@@ -322,6 +332,7 @@ def compute_control(
         lifted=lifted,
         saturated=saturated,
         center_cam_m=center,
+        depth_error_m=float(np.linalg.norm(center) - config.inspection_distance_m),
     )
 
 
@@ -351,15 +362,21 @@ def apple_center_base(center_cam_m: np.ndarray, T_base_cam: np.ndarray) -> np.nd
 
 @dataclass
 class ConvergenceMonitor:
-    """The paper's criterion held for the settling time: sum of squared errors < threshold."""
+    """The paper's criterion (sum of squared errors < threshold), and the depth within its
+    tolerance if one is given, held for the settling time."""
 
     threshold: float
     settle_s: float
+    depth_tolerance_m: float | None = None
     _since_s: float | None = None
 
-    def update(self, error_norm: float, t_s: float) -> bool:
-        """Feed one error (sum of squares) at t_s; True once it has stayed below for settle_s."""
-        if not error_norm < self.threshold:
+    def update(self, error_norm: float, t_s: float, depth_error_m: float = 0.0) -> bool:
+        """Feed one error (sum of squares) and depth error (m) at t_s; True once both have
+        stayed within bounds for settle_s."""
+        within = error_norm < self.threshold and (
+            self.depth_tolerance_m is None or abs(depth_error_m) < self.depth_tolerance_m
+        )
+        if not within:
             self._since_s = None
             return False
         if self._since_s is None:

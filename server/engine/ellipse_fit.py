@@ -46,13 +46,23 @@ class EllipseFit:
     inlier_ratio: float
 
 
+_MINOR_COLUMNS = np.array([[j for j in range(6) if j != i] for i in range(6)])
+_COFACTOR_SIGNS = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
+
+
 def conic_from_points(points: np.ndarray) -> np.ndarray:
     """Conic coefficients (A, B, C, D, E, F), unit norm, through five points (5, 2) or batched
-    (K, 5, 2): A x^2 + B x y + C y^2 + D x + E y + F = 0."""
+    (K, 5, 2): A x^2 + B x y + C y^2 + D x + E y + F = 0.
+
+    The coefficients are the null vector of the 5 x 6 design matrix, i.e. its signed 5 x 5
+    minors (the generalised cross product of its rows): half the cost of a batched SVD. Five
+    points on no unique conic (four collinear) give the zero vector, which no test accepts."""
     x, y = points[..., 0], points[..., 1]
     design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1)
-    _, _, vt = np.linalg.svd(design)
-    return vt[..., -1, :]
+    minors = np.linalg.det(design[..., _MINOR_COLUMNS].swapaxes(-3, -2))
+    conics = minors * _COFACTOR_SIGNS
+    norm = np.linalg.norm(conics, axis=-1, keepdims=True)
+    return conics / np.maximum(norm, 1e-300)
 
 
 def circle_conics(triples: np.ndarray) -> np.ndarray:

@@ -33,7 +33,6 @@ from server.engine.detector import (
     Candidate,
     DetectorConfig,
     detect_candidates,
-    fruit_probability,
     fruit_probability_of_chroma,
     warm_chroma_of,
 )
@@ -64,10 +63,30 @@ def lab_planes(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return lab[..., 0] * np.float32(100.0 / 255.0), lab[..., 1] - 128.0, lab[..., 2] - 128.0
 
 
-def hue_and_chroma(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Lab hue angle (deg, in (-180, 180]) and chroma of every pixel of a BGR image."""
-    _, a_star, b_star = lab_planes(image_bgr)
-    return np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
+@dataclass(frozen=True)
+class RoiColour:
+    """The colour planes of an image crop (origin x0, y0 px in the image), converted once per
+    frame and shared by the boundary search, the colour checks and the skin model."""
+
+    x0: int
+    y0: int
+    lightness: np.ndarray
+    a_star: np.ndarray
+    b_star: np.ndarray
+    fruit: np.ndarray
+    """Generic apple-colour membership (`fruit_probability`), unblurred."""
+
+    @classmethod
+    def of(cls, image_bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> RoiColour:
+        lightness, a_star, b_star = lab_planes(image_bgr[y0:y1, x0:x1])
+        fruit = fruit_probability_of_chroma(warm_chroma_of(a_star, b_star))
+        return cls(x0, y0, lightness, a_star, b_star, fruit)
+
+    def pixel_indices(self, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows and columns of the crop's pixels nearest to image points (N, 2) px, clamped."""
+        rows = np.clip(np.round(points_px[:, 1] - self.y0).astype(int), 0, self.fruit.shape[0] - 1)
+        cols = np.clip(np.round(points_px[:, 0] - self.x0).astype(int), 0, self.fruit.shape[1] - 1)
+        return rows, cols
 
 
 @dataclass(frozen=True)
@@ -85,17 +104,12 @@ class SkinColour:
     saturation: float
 
     @classmethod
-    def of(cls, image_bgr: np.ndarray, mask: np.ndarray) -> SkinColour | None:
-        """The skin colour of the masked pixels of a BGR image (circular mean hue); None if
-        the mask is empty."""
-        lightness, a_star, b_star = (plane[mask] for plane in lab_planes(image_bgr))
-        if lightness.size == 0:
-            return None
+    def of(cls, lightness: np.ndarray, a_star: np.ndarray, b_star: np.ndarray) -> SkinColour:
+        """The skin colour of pixels given by their L*, a* and b* (circular mean hue)."""
         mean = float(np.arctan2(b_star.sum(), a_star.sum()))
         along = a_star * np.cos(mean) + b_star * np.sin(mean)
-        return cls(
-            float(np.degrees(mean)), float(np.median(along / (lightness + DARK_LIGHTNESS_LAB)))
-        )
+        saturation = float(np.median(along / (lightness + DARK_LIGHTNESS_LAB)))
+        return cls(float(np.degrees(mean)), saturation)
 
     def blended(self, other: SkinColour, rate: float) -> SkinColour:
         """A running average moved ``rate`` of the way towards ``other``."""
@@ -390,7 +404,7 @@ class AppleTracker:
         if any(np.hypot(c.x_px - x, c.y_px - y) < 0.5 * r for c in found):
             return []
         prior = Ellipse(x, y, r, r, 0.0)
-        fit = self._fit_in_roi(image_bgr, Roi(x, y, self.config.roi_scale * r), prior)
+        fit, _ = self._fit_in_roi(image_bgr, Roi(x, y, self.config.roi_scale * r), prior)
         if fit is None:
             return []
         e = fit.ellipse
@@ -450,13 +464,13 @@ class AppleTracker:
     def _track(self, image_bgr: np.ndarray, t_s: float) -> TrackResult:
         prior = self._predicted(t_s)
         roi = Roi(prior.xc, prior.yc, self._roi_radius_px)
-        fit = self._fit_in_roi(image_bgr, roi, prior)
+        fit, colour = self._fit_in_roi(image_bgr, roi, prior)
         failure = self._inconsistency(fit, prior) if fit is not None else "no outline in the ROI"
         if failure is not None:
             return self._lose(t_s, roi, failure)
-        assert fit is not None
+        assert fit is not None and colour is not None
         self._accept(fit, t_s)
-        self._learn_skin(image_bgr, fit.ellipse)
+        self._learn_skin(colour, fit.ellipse)
         visible = self._visible_fraction(fit)
         features_px = ellipse_features_px(fit.ellipse, self.config.five_dof)
         reason = "tracking" if self.state is TrackerState.TRACKING else "re-acquired in the ROI"
@@ -500,11 +514,14 @@ class AppleTracker:
         self._roi_radius_px = self.config.roi_scale * radius
         self.decision.reinforce(fit.ellipse.xc, fit.ellipse.yc, radius, self.config.decision_decay)
 
-    def _fit_in_roi(self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse) -> EllipseFit | None:
+    def _fit_in_roi(
+        self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse
+    ) -> tuple[EllipseFit | None, RoiColour | None]:
+        """The target's ellipse fitted in the ROI (None if none fits) and the ROI's colour."""
         boundary = self._boundary_points(image_bgr, roi, prior)
         if boundary is None:
-            return None
-        points, membership, origin = boundary
+            return None, None
+        points, membership, colour = boundary
         prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
         gate = max(self.config.gate_scale * prior_radius, self.config.min_gate_px)
         radius_factor = self.config.max_radius_change
@@ -519,15 +536,15 @@ class AppleTracker:
         )
         fit = ransac_ellipse(points, self._rng, ransac, prior=prior, gate_px=gate)
         if fit is None:
-            return None
-        return refine_to_edges(fit, membership, origin)
+            return None, colour
+        return refine_to_edges(fit, membership, (colour.x0, colour.y0)), colour
 
     def _boundary_points(
         self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse
-    ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]] | None:
+    ) -> tuple[np.ndarray, np.ndarray, RoiColour] | None:
         """Chain-code boundary points (px) of the apple-coloured regions in the ROI that belong
         to the target (those whose contour runs mostly near the predicted outline), with the
-        ROI's membership map and its origin (x0, y0) in the image."""
+        ROI's membership map and colour planes."""
         height, width = image_bgr.shape[:2]
         x0, x1 = (
             int(max(0, roi.x_px - roi.radius_px)),
@@ -539,10 +556,9 @@ class AppleTracker:
         )
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
+        colour = RoiColour.of(image_bgr, x0, y0, x1, y1)
         membership = cv2.GaussianBlur(
-            self._target_membership(image_bgr[y0:y1, x0:x1]),
-            (0, 0),
-            self.config.membership_blur_px,
+            self._target_membership(colour), (0, 0), self.config.membership_blur_px
         )
         yy, xx = np.ogrid[y0:y1, x0:x1]
         distance = np.sqrt((xx - prior.xc) ** 2 + (yy - prior.yc) ** 2)
@@ -552,10 +568,10 @@ class AppleTracker:
         contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
         points = self._target_boundary(contours, prior, (width, height))
         if points is not None and self._hue_range_deg is not None:
-            points = self._same_colour_side(points, image_bgr[y0:y1, x0:x1], (x0, y0), prior)
+            points = self._same_colour_side(points, colour, prior)
         if points is None or len(points) < 6:
             return None
-        return points, membership, (x0, y0)
+        return points, membership, colour
 
     def _min_axis_ratio(self, prior: Ellipse) -> float:
         """Least minor/major axis ratio an apple's image can have at the predicted position.
@@ -568,7 +584,7 @@ class AppleTracker:
         return self.config.axis_ratio_tolerance / float(np.sqrt(1.0 + x * x + y * y))
 
     def _same_colour_side(
-        self, points: np.ndarray, roi_bgr: np.ndarray, origin: tuple[int, int], prior: Ellipse
+        self, points: np.ndarray, colour: RoiColour, prior: Ellipse
     ) -> np.ndarray:
         """Drop the boundary points whose inner side is fruit of another hue than the target's:
         where a neighbouring apple of another colour touches the target, the merged outline's
@@ -576,51 +592,48 @@ class AppleTracker:
         over a thin rim, glare, deep shade) stay."""
         towards_centre = np.array([prior.xc, prior.yc]) - points
         towards_centre /= np.maximum(np.linalg.norm(towards_centre, axis=1, keepdims=True), 1e-9)
-        inner = points + INNER_SAMPLE_PX * towards_centre - origin
-        cols = np.clip(np.round(inner[:, 0]).astype(int), 0, roi_bgr.shape[1] - 1)
-        rows = np.clip(np.round(inner[:, 1]).astype(int), 0, roi_bgr.shape[0] - 1)
-        samples = roi_bgr[rows, cols][None, :, :]
-        hue, chroma = hue_and_chroma(samples)
-        fruit_like = fruit_probability(samples)[0] > 0.5
+        rows, cols = colour.pixel_indices(points + INNER_SAMPLE_PX * towards_centre)
+        a_star, b_star = colour.a_star[rows, cols], colour.b_star[rows, cols]
+        hue, chroma = np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
+        fruit_like = colour.fruit[rows, cols] > 0.5
         low, high = self._hue_range_deg
-        other_hue = (chroma[0] > MIN_CHROMA_FOR_HUE) & ((hue[0] < low) | (hue[0] > high))
+        other_hue = (chroma > MIN_CHROMA_FOR_HUE) & ((hue < low) | (hue > high))
         return points[~(fruit_like & other_hue)]
 
-    def _target_membership(self, roi_bgr: np.ndarray) -> np.ndarray:
+    def _target_membership(self, colour: RoiColour) -> np.ndarray:
         """Apple-colour membership of the ROI's pixels (float32 in [0, 1]); once the target's
         skin is learned, also weighted by how close their saturation along the skin's hue
         comes to the skin's (see ``skin_saturation_fraction``)."""
-        lightness, a_star, b_star = lab_planes(roi_bgr)
-        membership = fruit_probability_of_chroma(warm_chroma_of(a_star, b_star))
         if self._skin is None:
-            return membership
+            return colour.fruit
         fraction = self.config.skin_saturation_fraction
-        return membership * self._skin.likeness(lightness, a_star, b_star, fraction)
+        likeness = self._skin.likeness(colour.lightness, colour.a_star, colour.b_star, fraction)
+        return colour.fruit * likeness
 
-    def _learn_skin(self, image_bgr: np.ndarray, ellipse: Ellipse) -> None:
+    def _learn_skin(self, colour: RoiColour, ellipse: Ellipse) -> None:
         """Follow the target's skin colour from the inner part of the fitted outline (a
         running average): its hue range (5th-95th percentile, widened by HUE_MARGIN_DEG), its
-        mean hue and its median chroma along that hue. Only fruit-coloured pixels count: a leaf
-        over the apple's middle is not its skin."""
+        mean hue and its median saturation along that hue. Only fruit-coloured pixels count: a
+        leaf over the apple's middle is not its skin."""
         radius = 0.7 * np.sqrt(ellipse.semi_major * ellipse.semi_minor)
-        height, width = image_bgr.shape[:2]
-        x0, x1 = int(max(0, ellipse.xc - radius)), int(min(width, ellipse.xc + radius + 1))
-        y0, y1 = int(max(0, ellipse.yc - radius)), int(min(height, ellipse.yc + radius + 1))
+        height, width = colour.fruit.shape
+        cx, cy = ellipse.xc - colour.x0, ellipse.yc - colour.y0
+        x0, x1 = int(max(0, cx - radius)), int(min(width, cx + radius + 1))
+        y0, y1 = int(max(0, cy - radius)), int(min(height, cy + radius + 1))
         if x1 - x0 < 4 or y1 - y0 < 4:
             return
-        patch = image_bgr[y0:y1, x0:x1]
-        hue, chroma = hue_and_chroma(patch)
+        window = (slice(y0, y1), slice(x0, x1))
+        a_star, b_star = colour.a_star[window], colour.b_star[window]
+        hue, chroma = np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
         yy, xx = np.ogrid[y0:y1, x0:x1]
-        inside = (xx - ellipse.xc) ** 2 + (yy - ellipse.yc) ** 2 <= radius**2
-        skin = inside & (chroma > MIN_CHROMA_FOR_HUE) & (fruit_probability(patch) > 0.5)
+        inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= radius**2
+        skin = inside & (chroma > MIN_CHROMA_FOR_HUE) & (colour.fruit[window] > 0.5)
         coloured = hue[skin]
         if coloured.size < 20:
             return
         low, high = np.percentile(coloured, [5.0, 95.0])
         observed = (float(low) - HUE_MARGIN_DEG, float(high) + HUE_MARGIN_DEG)
-        seen = SkinColour.of(patch, skin)
-        if seen is None:
-            return
+        seen = SkinColour.of(colour.lightness[window][skin], a_star[skin], b_star[skin])
         rate = HUE_LEARNING_RATE
         if self._hue_range_deg is None or self._skin is None:
             self._hue_range_deg, self._skin = observed, seen

@@ -396,7 +396,11 @@ class ServoLoop:
         )
         candidate = None if spec.candidate_id is None else self._candidate(spec.candidate_id)
         self._job = _Job(spec, controller, now, candidate=candidate)
-        self._monitor = ConvergenceMonitor(controller.convergence_threshold, controller.settle_s)
+        self._monitor = ConvergenceMonitor(
+            controller.convergence_threshold,
+            controller.settle_s,
+            controller.convergence_depth_tolerance_m,
+        )
         self._last_output = None
         self._result = None
         self._tracked = self._tracked_visible_s = None
@@ -533,12 +537,14 @@ class ServoLoop:
             self._halt(now, EngineState.FAILED, "non-finite velocity command")
             return np.zeros(6)
         self._last_output = output
-        if self._monitor.update(output.error_norm, now) and self.state is EngineState.SERVOING:
+        converged = self._monitor.update(output.error_norm, now, output.depth_error_m)
+        if converged and self.state is EngineState.SERVOING:
             job.converged_at_s = now
             self._set_state(
                 now,
                 EngineState.CONVERGED,
-                f"error {output.error_norm:.2e} < {job.controller.convergence_threshold:.0e} "
+                f"error {output.error_norm:.2e} < {job.controller.convergence_threshold:.0e}, "
+                f"depth off by {1e3 * output.depth_error_m:+.1f} mm, "
                 f"for {job.controller.settle_s:.1f} s; holding",
             )
         return output.v_cam
