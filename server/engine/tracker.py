@@ -46,6 +46,9 @@ INNER_SAMPLE_PX = 3.0
 MIN_CHROMA_FOR_HUE = 8.0
 """Lab chroma below which a pixel's hue is not trusted (glare, deep shade, grey)."""
 HUE_MARGIN_DEG = 15.0
+STATISTICS_STEP_PX = 2
+"""Colour statistics (the membership threshold's medians, the skin model) use every second
+pixel in each direction: a quarter of the work, the same medians to well within their spread."""
 HUE_LEARNING_RATE = 0.2
 
 
@@ -622,10 +625,11 @@ class AppleTracker:
         y0, y1 = int(max(0, cy - radius)), int(min(height, cy + radius + 1))
         if x1 - x0 < 4 or y1 - y0 < 4:
             return
-        window = (slice(y0, y1), slice(x0, x1))
+        step = STATISTICS_STEP_PX
+        window = (slice(y0, y1, step), slice(x0, x1, step))
         a_star, b_star = colour.a_star[window], colour.b_star[window]
         hue, chroma = np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
-        yy, xx = np.ogrid[y0:y1, x0:x1]
+        yy, xx = np.ogrid[y0:y1:step, x0:x1:step]
         inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= radius**2
         skin = inside & (chroma > MIN_CHROMA_FOR_HUE) & (colour.fruit[window] > 0.5)
         coloured = hue[skin]
@@ -651,6 +655,8 @@ class AppleTracker:
         surroundings' (a ring outside it), so that greyish bark or a noisy backdrop next to the
         apple does not merge with it; bounded so that a poor estimate cannot run away."""
         radius = np.sqrt(prior.semi_major * prior.semi_minor)
+        step = STATISTICS_STEP_PX
+        membership, distance = membership[::step, ::step], distance[::step, ::step]
         inside = membership[distance <= 0.5 * radius]
         outside = membership[(distance >= 1.25 * radius) & (distance <= 1.6 * radius)]
         if inside.size == 0 or outside.size == 0:
