@@ -23,7 +23,7 @@ MIN_POINTS = 6
 class RansacConfig:
     """RANSAC parameters: hypotheses per fit, inlier distance (px), and the sanity gate."""
 
-    iterations: int = 100
+    iterations: int = 50
     """Hypotheses per batch; batches are drawn until the standard RANSAC bound for the best
     inlier ratio so far is met (``confidence``), at most ``max_iterations``."""
     max_iterations: int = 800
@@ -86,14 +86,31 @@ def circle_conics(triples: np.ndarray) -> np.ndarray:
     return conics / np.linalg.norm(conics, axis=1, keepdims=True)
 
 
+def _values_and_gradients(
+    conics: np.ndarray, points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """f(p), df/dx and df/dy of conics (K, 6) at points (N, 2), each (K, N). The conic and its
+    gradient are linear in the coefficients: three matrix products over the points'
+    monomials score every hypothesis at once."""
+    x, y = points[:, 0], points[:, 1]
+    ones = np.ones_like(x)
+    value = conics @ np.stack([x * x, x * y, y * y, x, y, ones])
+    gx = conics[:, [0, 1, 3]] @ np.stack([2 * x, y, ones])
+    gy = conics[:, [1, 2, 4]] @ np.stack([x, 2 * y, ones])
+    return value, gx, gy
+
+
 def sampson_distance(conics: np.ndarray, points: np.ndarray) -> np.ndarray:
     """|f(p)| / |grad f(p)| for conics (K, 6) and points (N, 2): (K, N), in point units."""
-    A, B, C, D, E, F = (conics[:, i : i + 1] for i in range(6))
-    x, y = points[:, 0][None, :], points[:, 1][None, :]
-    value = A * x * x + B * x * y + C * y * y + D * x + E * y + F
-    gx = 2 * A * x + B * y + D
-    gy = B * x + 2 * C * y + E
+    value, gx, gy = _values_and_gradients(conics, points)
     return np.abs(value) / np.maximum(np.hypot(gx, gy), 1e-12)
+
+
+def within_sampson_distance(conics: np.ndarray, points: np.ndarray, distance: float) -> np.ndarray:
+    """Whether each point (N, 2) lies within ``distance`` (point units) of each conic (K, 6) by
+    the Sampson distance: (K, N) booleans, compared in squares (no root, no division)."""
+    value, gx, gy = _values_and_gradients(conics, points)
+    return value * value < distance * distance * (gx * gx + gy * gy)
 
 
 def ellipse_from_conic(conic: np.ndarray) -> Ellipse | None:
@@ -177,12 +194,13 @@ def ransac_ellipse(
         conics = conics[_plausible(conics, config, prior, gate_px, origin, scale)]
         if not len(conics):
             continue
-        support = (sampson_distance(conics, scoring) * scale < config.inlier_threshold_px).sum(1)
+        threshold = config.inlier_threshold_px / scale
+        support = within_sampson_distance(conics, scoring, threshold).sum(1)
         if support.max() > best_support:
             best, best_support = conics[int(np.argmax(support))], int(support.max())
     if best is None:
         return None
-    inliers = sampson_distance(best[None, :], unit)[0] * scale < config.inlier_threshold_px
+    inliers = within_sampson_distance(best[None, :], unit, config.inlier_threshold_px / scale)[0]
     return _refine(points, inliers, config)
 
 
