@@ -197,6 +197,9 @@ def _controller_config(args: argparse.Namespace):
         fixed_gain=args.fixed_gain,
         secondary_task=not args.no_secondary_task,
         convergence_threshold=args.threshold,
+        convergence_depth_tolerance_m=(
+            args.depth_tolerance_mm / 1e3 if args.depth_tolerance_mm > 0 else None
+        ),
     )
 
 
@@ -395,6 +398,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--threshold", type=float, default=1e-4, help="convergence: sum of squared errors"
+    )
+    run.add_argument(
+        "--depth-tolerance-mm",
+        type=float,
+        default=10.0,
+        help="convergence also needs the estimated depth this close to the inspection distance"
+        " (mm; 0: the paper's criterion alone)",
     )
     run.add_argument(
         "--from-model",

@@ -109,11 +109,13 @@ class ControllerConfig:
     hold_tolerance_rad: float = 0.01
     convergence_threshold: float = 1e-4
     """The paper's criterion: sum of squared feature errors (normalised units)."""
-    convergence_depth_tolerance_m: float | None = 0.005
+    convergence_depth_tolerance_m: float | None = 0.01
     """Beyond the paper: converged also needs the estimated distance to the apple's centre
     within this of the inspection distance (m; None: the paper's criterion alone). The five
     features weigh depth only through the ellipse's moments, which are small numbers: a
-    centred 76 mm apple meets 1e-4 from 0.39 m when the inspection distance is 0.2 m."""
+    centred 76 mm apple meets 1e-4 from 0.39 m when the inspection distance is 0.2 m. 1 cm is
+    what an apple swaying in an 8 km/h wind keeps to for the settling time (5 mm failed 1 in 20
+    outdoor-wind runs that way)."""
     settle_s: float = 0.3
     """The criterion must hold this long (s) to count as converged."""
     pinv_rcond: float = 1e-6

@@ -23,7 +23,7 @@ MIN_POINTS = 6
 class RansacConfig:
     """RANSAC parameters: hypotheses per fit, inlier distance (px), and the sanity gate."""
 
-    iterations: int = 50
+    iterations: int = 100
     """Hypotheses per batch; batches are drawn until the standard RANSAC bound for the best
     inlier ratio so far is met (``confidence``), at most ``max_iterations``."""
     max_iterations: int = 800

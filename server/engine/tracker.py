@@ -162,6 +162,11 @@ class TrackerConfig:
     gate_scale: float = 0.2
     lost_gate_scale: float = 0.5
     reacquire_distance_scale: float = 0.75
+    reacquire_radius_change: float = 1.6
+    """A candidate re-selected after a loss may differ in radius from the lost target's last
+    fit by up to this factor: that fit was often a partial one (it is why the target was lost)
+    and the camera kept approaching while it coasted. The position test (within
+    ``reacquire_distance_scale`` radii) is what keeps neighbours out."""
     min_gate_px: float = 8.0
     max_radius_change: float = 1.1
     max_radius_change_lost: float = 1.35
@@ -441,7 +446,7 @@ class AppleTracker:
         radius = float(np.sqrt(lost.semi_major * lost.semi_minor))
         moved = np.hypot(candidate.x_px - lost.xc, candidate.y_px - lost.yc)
         ratio = candidate.r_px / radius
-        limit = self.config.max_radius_change_lost
+        limit = self.config.reacquire_radius_change
         return bool(
             moved <= self.config.reacquire_distance_scale * radius and 1 / limit <= ratio <= limit
         )
