@@ -125,6 +125,34 @@ def test_roi_grows_then_the_tracker_searches_again() -> None:
     assert radii[-1] * 1.5 >= np.hypot(640, 480)
 
 
+def test_after_a_loss_the_grown_target_is_taken_back_and_a_neighbour_is_not() -> None:
+    """Lost at radius 40 px, the apple comes back 1.5x larger where it was (the camera kept
+    approaching) beside a neighbour of the lost size: the tracker takes the apple back, not the
+    neighbour."""
+    tracker = make_tracker()
+    base = leafy_background(5)
+    with_apple = base.copy()
+    draw_apple(with_apple, 300.0, 240.0, 40.0)
+    k = 0
+    for k in range(6):
+        tracker.process(with_apple, k / 30.0)
+    assert tracker.state is TrackerState.TRACKING
+    while tracker.state is not TrackerState.SEARCHING:
+        k += 1
+        tracker.process(base, k / 30.0)
+    grown = base.copy()
+    draw_apple(grown, 304.0, 238.0, 60.0)
+    draw_apple(grown, 450.0, 240.0, 40.0)
+    for _ in range(12):
+        k += 1
+        result = tracker.process(grown, k / 30.0)
+        if result.tracked:
+            break
+    assert result.tracked, result.reason
+    assert np.hypot(result.ellipse_px.xc - 304.0, result.ellipse_px.yc - 238.0) < 1.0
+    assert result.ellipse_px.semi_major == pytest.approx(60.0, abs=1.0)
+
+
 def test_identity_kept_with_two_touching_apples() -> None:
     tracker = make_tracker()
     base = leafy_background(3)
