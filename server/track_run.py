@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from server.clock import ManualClock
-from server.engine.detector import DetectorConfig, plain_hough_baseline
+from server.engine.detector import DetectorConfig, detect_candidates, plain_hough_baseline
 from server.engine.features import Ellipse
 from server.engine.kinematics import MicoKinematics
 from server.engine.spatial import interpolate_pose, look_at_rotation, make_transform
@@ -135,7 +135,11 @@ def run_tracking(
     tracker_config: TrackerConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> TrackingRun:
-    """Run the paper's tracker along the script and score it against ground truth."""
+    """Run the paper's tracker along the script and score it against ground truth.
+
+    The detector runs once on the first frame before the timed cycles: the first call in a
+    process pays OpenCV's and NumPy's one-off set-up (160 ms against 21 ms for the next on a
+    bottom-up frame), which a live server pays at start, before any job."""
     script = script or ApproachScript()
     start_distance = world.scenario.target.start_distance_m
     expected_radius = world.intrinsics.fx_px * world.target.radius_m / start_distance
@@ -148,7 +152,9 @@ def run_tracking(
     if world.scenario.target.start_image_uv_px is not None:
         tracker.restart(*world.scenario.target.start_image_uv_px)
     series: dict[str, list] = {key: [] for key in _SERIES_KEYS}
-    for frame in _frames(world, kinematics, script, progress):
+    for index, frame in enumerate(_frames(world, kinematics, script, progress)):
+        if index == 0:
+            detect_candidates(frame.image_bgr, tracker.detector_config)
         started = time.perf_counter()
         result = tracker.process(frame.image_bgr, frame.stamp_s)
         elapsed_ms = (time.perf_counter() - started) * 1e3
