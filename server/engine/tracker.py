@@ -58,6 +58,11 @@ SKIN_LIKENESS_SOFTNESS = 0.3
 membership's, so that sensor noise does not flip pixels)."""
 DARK_LIGHTNESS_LAB = 5.0
 """Added to L* before dividing by it, so that noise in near-black pixels gives no saturation."""
+FRUIT_SATURATION = 0.1
+FRUIT_SATURATION_SOFTNESS = 0.04
+"""The generic fruit membership's threshold and ramp (warm chroma 5 +- 2) divided by a middle
+lightness (L* 45 + 5): on the target's shaded side, whose chroma falls with its lightness,
+warm saturation keeps the skin in the target's membership up to its outline."""
 
 
 def lab_planes(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -616,7 +621,12 @@ class AppleTracker:
             return colour.fruit
         fraction = self.config.skin_saturation_fraction
         likeness = self._skin.likeness(colour.lightness, colour.a_star, colour.b_star, fraction)
-        return colour.fruit * likeness
+        warm = warm_chroma_of(colour.a_star, colour.b_star) / (
+            colour.lightness + DARK_LIGHTNESS_LAB
+        )
+        ramp = np.clip((warm - FRUIT_SATURATION) / FRUIT_SATURATION_SOFTNESS, -30, 30)
+        shaded_fruit = 1.0 / (1.0 + np.exp(-ramp))
+        return np.maximum(colour.fruit, shaded_fruit) * likeness
 
     def _learn_skin(self, colour: RoiColour, ellipse: Ellipse) -> None:
         """Follow the target's skin colour from the inner part of the fitted outline (a
