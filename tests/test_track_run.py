@@ -34,6 +34,19 @@ def test_tracker_follows_the_target_along_an_approach(kinematics) -> None:
     assert summary["radius_err_pct_median"] < 2.0
 
 
+def test_a_diseased_apple_in_shade_is_fitted_to_its_outline(kinematics) -> None:
+    """`disease`: dark patches on the rim and a shaded side whose chroma is too low for the
+    generic fruit colour; the fit must still follow the true outline (the renderer's ground
+    truth) to within a pixel (it was 1.6 px off, towards the lit side, before the target's
+    membership used warm saturation)."""
+    world = load_world("disease", kinematics)
+    run = run_tracking(world, kinematics, ApproachScript(approach_s=1.5, hold_s=0.2))
+    summary = run.summary
+    assert summary["selected_correct_target"] and summary["identity_switches"] == 0
+    assert summary["centre_err_px_median"] < 1.0
+    assert summary["radius_err_pct_median"] < 1.0
+
+
 def test_identify_matches_the_nearest_true_apple(kinematics) -> None:
     from server.clock import ManualClock
     from server.hardware.simulation import build_rig
