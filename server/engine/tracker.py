@@ -614,9 +614,10 @@ class AppleTracker:
         return points[~(fruit_like & other_hue)]
 
     def _target_membership(self, colour: RoiColour) -> np.ndarray:
-        """Apple-colour membership of the ROI's pixels (float32 in [0, 1]); once the target's
-        skin is learned, also weighted by how close their saturation along the skin's hue
-        comes to the skin's (see ``skin_saturation_fraction``)."""
+        """Apple-colour membership of the ROI's pixels (float32 in [0, 1]). Once the target's
+        skin is learned: the generic fruit colour or warm saturation (for the shaded side, see
+        FRUIT_SATURATION), weighted by how close their saturation along the skin's hue comes to
+        the skin's (see ``skin_saturation_fraction``)."""
         if self._skin is None:
             return colour.fruit
         fraction = self.config.skin_saturation_fraction
