@@ -167,12 +167,21 @@ def projected_radius_range_px(
     return r_min, r_max
 
 
+def lab_planes(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CIE L* (0-100), a* and b* of a BGR image (float32)."""
+    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
+    return lab[..., 0] * np.float32(100.0 / 255.0), lab[..., 1] - 128.0, lab[..., 2] - 128.0
+
+
+def logistic(ramp: np.ndarray) -> np.ndarray:
+    """1 / (1 + exp(-ramp)), the soft membership ramps' shape (clipped so exp never overflows)."""
+    return 1.0 / (1.0 + np.exp(-np.clip(ramp, -30.0, 30.0)))
+
+
 def warm_chroma(image_bgr: np.ndarray) -> np.ndarray:
     """Lab a* and b* projected on the `WARM_HUE_AXIS_DEG` axis (Lab units, float32)."""
-    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB)
-    return warm_chroma_of(
-        lab[..., 1].astype(np.float32) - 128.0, lab[..., 2].astype(np.float32) - 128.0
-    )
+    _, a_star, b_star = lab_planes(image_bgr)
+    return warm_chroma_of(a_star, b_star)
 
 
 def warm_chroma_of(a_star: np.ndarray, b_star: np.ndarray) -> np.ndarray:
@@ -194,8 +203,7 @@ def fruit_probability(image_bgr: np.ndarray) -> np.ndarray:
 
 def fruit_probability_of_chroma(warm_chroma_lab: np.ndarray) -> np.ndarray:
     """`fruit_probability` of pixels given by their warm chroma (Lab units)."""
-    ramp = (warm_chroma_lab - FRUIT_CHROMA_LAB) / FRUIT_CHROMA_SOFTNESS_LAB
-    return 1.0 / (1.0 + np.exp(-ramp))
+    return logistic((warm_chroma_lab - FRUIT_CHROMA_LAB) / FRUIT_CHROMA_SOFTNESS_LAB)
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,8 @@ from server.engine.detector import (
     DetectorConfig,
     detect_candidates,
     fruit_probability_of_chroma,
+    lab_planes,
+    logistic,
     warm_chroma_of,
 )
 from server.engine.ellipse_fit import EllipseFit, RansacConfig, ransac_ellipse, refine_to_edges
@@ -65,10 +67,14 @@ lightness (L* 45 + 5): on the target's shaded side, whose chroma falls with its 
 warm saturation keeps the skin in the target's membership up to its outline."""
 
 
-def lab_planes(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """CIE L* (0-100), a* and b* of a BGR image (float32)."""
-    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
-    return lab[..., 0] * np.float32(100.0 / 255.0), lab[..., 1] - 128.0, lab[..., 2] - 128.0
+def saturation_of(chroma_lab: np.ndarray, lightness: np.ndarray) -> np.ndarray:
+    """Chroma (or a chroma component, Lab units) per unit of L*: what shade leaves unchanged."""
+    return chroma_lab / (lightness + DARK_LIGHTNESS_LAB)
+
+
+def hue_and_chroma_of(a_star: np.ndarray, b_star: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lab hue angle (deg, in (-180, 180]) and chroma of pixels given by a* and b*."""
+    return np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
 
 
 @dataclass(frozen=True)
@@ -81,14 +87,16 @@ class RoiColour:
     lightness: np.ndarray
     a_star: np.ndarray
     b_star: np.ndarray
+    warm_chroma: np.ndarray
+    """a* and b* on the detector's warm axis (`warm_chroma_of`)."""
     fruit: np.ndarray
     """Generic apple-colour membership (`fruit_probability`), unblurred."""
 
     @classmethod
     def of(cls, image_bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> RoiColour:
         lightness, a_star, b_star = lab_planes(image_bgr[y0:y1, x0:x1])
-        fruit = fruit_probability_of_chroma(warm_chroma_of(a_star, b_star))
-        return cls(x0, y0, lightness, a_star, b_star, fruit)
+        warm = warm_chroma_of(a_star, b_star)
+        return cls(x0, y0, lightness, a_star, b_star, warm, fruit_probability_of_chroma(warm))
 
     def pixel_indices(self, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the crop's pixels nearest to image points (N, 2) px, clamped."""
@@ -105,8 +113,8 @@ class SkinColour:
     Saturation rather than chroma: shade scales an apple's chroma and lightness together, so
     its shaded side keeps the saturation of its sunlit side, while bark, posts and dry grass,
     warm enough to pass the generic fruit colour, have a fifth of it or less (a rendered
-    outdoor frame: yellow skin 0.8-0.96 from the 5th to the 95th percentile, trellis bark
-    0.08-0.22)."""
+    outdoor frame: yellow skin 0.80-0.96 from the 5th to the 95th percentile; the other
+    fruit-coloured pixels, trellis bark mostly, peak at 0.08-0.22)."""
 
     hue_deg: float
     saturation: float
@@ -116,8 +124,7 @@ class SkinColour:
         """The skin colour of pixels given by their L*, a* and b* (circular mean hue)."""
         mean = float(np.arctan2(b_star.sum(), a_star.sum()))
         along = a_star * np.cos(mean) + b_star * np.sin(mean)
-        saturation = float(np.median(along / (lightness + DARK_LIGHTNESS_LAB)))
-        return cls(float(np.degrees(mean)), saturation)
+        return cls(float(np.degrees(mean)), float(np.median(saturation_of(along, lightness))))
 
     def blended(self, other: SkinColour, rate: float) -> SkinColour:
         """A running average moved ``rate`` of the way towards ``other``."""
@@ -134,10 +141,10 @@ class SkinColour:
         ramp of the saturation along this skin's hue, at ``fraction`` of the skin's."""
         axis = np.radians(self.hue_deg)
         along = a_star * np.float32(np.cos(axis)) + b_star * np.float32(np.sin(axis))
-        saturation = along / (lightness + np.float32(DARK_LIGHTNESS_LAB))
         threshold = max(fraction * self.saturation, 1e-3)
-        ramp = np.clip((saturation - threshold) / (SKIN_LIKENESS_SOFTNESS * threshold), -30, 30)
-        return 1.0 / (1.0 + np.exp(-ramp))
+        return logistic(
+            (saturation_of(along, lightness) - threshold) / (SKIN_LIKENESS_SOFTNESS * threshold)
+        )
 
 
 class TrackerState(enum.StrEnum):
@@ -606,8 +613,7 @@ class AppleTracker:
         towards_centre = np.array([prior.xc, prior.yc]) - points
         towards_centre /= np.maximum(np.linalg.norm(towards_centre, axis=1, keepdims=True), 1e-9)
         rows, cols = colour.pixel_indices(points + INNER_SAMPLE_PX * towards_centre)
-        a_star, b_star = colour.a_star[rows, cols], colour.b_star[rows, cols]
-        hue, chroma = np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
+        hue, chroma = hue_and_chroma_of(colour.a_star[rows, cols], colour.b_star[rows, cols])
         fruit_like = colour.fruit[rows, cols] > 0.5
         low, high = self._hue_range_deg
         other_hue = (chroma > MIN_CHROMA_FOR_HUE) & ((hue < low) | (hue > high))
@@ -622,11 +628,8 @@ class AppleTracker:
             return colour.fruit
         fraction = self.config.skin_saturation_fraction
         likeness = self._skin.likeness(colour.lightness, colour.a_star, colour.b_star, fraction)
-        warm = warm_chroma_of(colour.a_star, colour.b_star) / (
-            colour.lightness + DARK_LIGHTNESS_LAB
-        )
-        ramp = np.clip((warm - FRUIT_SATURATION) / FRUIT_SATURATION_SOFTNESS, -30, 30)
-        shaded_fruit = 1.0 / (1.0 + np.exp(-ramp))
+        warm = saturation_of(colour.warm_chroma, colour.lightness)
+        shaded_fruit = logistic((warm - FRUIT_SATURATION) / FRUIT_SATURATION_SOFTNESS)
         return np.maximum(colour.fruit, shaded_fruit) * likeness
 
     def _learn_skin(self, colour: RoiColour, ellipse: Ellipse) -> None:
@@ -644,7 +647,7 @@ class AppleTracker:
         step = STATISTICS_STEP_PX
         window = (slice(y0, y1, step), slice(x0, x1, step))
         a_star, b_star = colour.a_star[window], colour.b_star[window]
-        hue, chroma = np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
+        hue, chroma = hue_and_chroma_of(a_star, b_star)
         yy, xx = np.ogrid[y0:y1:step, x0:x1:step]
         inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= radius**2
         skin = inside & (chroma > MIN_CHROMA_FOR_HUE) & (colour.fruit[window] > 0.5)
