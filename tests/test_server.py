@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import json
 import struct
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 import pytest
@@ -265,6 +267,41 @@ def test_logs_are_filtered_and_paged(server):
     assert all(line["level"] in ("WARNING", "ERROR") for line in warnings)
     found = client.get("/api/v1/logs?q=loop%20ready", headers=observer).json()["logs"]
     assert found and all("loop ready" in line["message"] for line in found)
+
+
+def test_racing_starts_give_one_job_and_no_server_error(tmp_path):
+    """Retries of one start sent at once (a planner on a flaky link) get one job: one 201 and
+    replays of it; a different start racing them is a conflict, never a 500."""
+    with running_server(tmp_path) as (client, tokens):
+        operator = _auth(tokens["operator"])
+        assert client.post("/api/v1/lease", headers=operator).status_code == 200
+        barrier = threading.Barrier(7)
+
+        def post(key: str):
+            barrier.wait()
+            headers = {"Idempotency-Key": key, **operator}
+            return client.post("/api/v1/jobs", json={}, headers=headers)
+
+        with ThreadPoolExecutor(max_workers=7) as pool:
+            keys = ["retry"] * 6 + ["other"]
+            responses = list(pool.map(post, keys))
+        assert all(r.status_code in (200, 201, 409) for r in responses), [r.text for r in responses]
+        created = [r for r in responses if r.status_code == 201]
+        assert len(created) == 1
+        job_id = created[0].json()["id"]
+        retries, other = responses[:6], responses[6]
+        if other.status_code == 201:  # the other start won: every retry is a conflict
+            assert all(r.status_code == 409 for r in retries)
+        else:
+            _problem(other, 409)
+            assert {r.json()["id"] for r in retries} == {job_id}
+            assert all(
+                r.headers.get("Idempotent-Replayed") == "true"
+                for r in retries
+                if r.status_code == 200
+            )
+        jobs = client.get("/api/v1/jobs", headers=operator).json()["jobs"]
+        assert [j["id"] for j in jobs] == [job_id]
 
 
 def test_records_survive_a_restart_and_a_running_job_is_failed(tmp_path):

@@ -202,18 +202,16 @@ def post_job(
 ) -> schemas.Job:
     """Start a servo job. Honours ``Idempotency-Key``: a retry returns the same job."""
     host = _host(request)
-    if idempotency_key:
-        existing = host.store.job_by_idempotency_key(idempotency_key)
-        if existing is not None:
-            response.status_code = 200
-            response.headers["Idempotent-Replayed"] = "true"
-            return schemas.Job(**existing)
     try:
-        job = host.start_job(body.model_dump(), principal.label, idempotency_key)
+        job, replayed = host.start_job(body.model_dump(), principal.label, idempotency_key)
     except ConflictError as error:
         raise HTTPException(409, str(error)) from error
     except (KeyError, ValueError) as error:
         raise HTTPException(422, str(error).strip("'\"")) from error
+    if replayed:
+        response.status_code = 200
+        response.headers["Idempotent-Replayed"] = "true"
+        return schemas.Job(**job)
     host.store.audit(principal.label, principal.role, "start", f"job {job['id']}")
     response.headers["Location"] = f"/api/v1/jobs/{job['id']}"
     return schemas.Job(**job)

@@ -187,6 +187,11 @@ def job_state_of(engine_state: EngineState) -> tuple[str, str]:
     return "running", engine_state.value.lower()
 
 
+PENDING_JOB_TIMEOUT_S = 2.0
+"""How long (s) a submitted job may wait for the control loop (100 Hz: 200 ticks) before it is
+counted as refused."""
+
+
 class EngineHost:
     """The live engine: start, command, read, close."""
 
@@ -222,6 +227,8 @@ class EngineHost:
         self._frame_listeners: list[Callable[[], None]] = []
         self._recorder: _RunRecorder | None = None
         self._job_id: str | None = None
+        self._start_lock = threading.Lock()
+        self._pending_job: tuple[str, float] | None = None
         self._last_state: EngineState | None = None
         self._log_seq = 0
         self._monitor_running = threading.Event()
@@ -296,30 +303,43 @@ class EngineHost:
         """STOP: the arm halts at the next control tick."""
         self.loop.stop(reason)
 
-    def start_job(self, request: dict, owner: str, idempotency_key: str | None) -> dict:
-        """Start a servo job (request as the API's JobRequest dict); the stored job. A retry
-        with the same Idempotency-Key is answered by the route before it gets here."""
-        snapshot = self.snapshot()
-        state = snapshot.state if snapshot is not None else EngineState.IDLE
-        if state in ACTIVE_STATES and state is not EngineState.CONVERGED:
-            raise ConflictError(f"job {snapshot.job_id} is running ({state.value})")
-        spec = self._job_spec(request, snapshot)
-        now = time.time()
-        job = {
-            "id": spec.job_id,
-            "spec": request,
-            "state": "queued",
-            "phase": "queued",
-            "reason": "waiting for the next control tick",
-            "created": now,
-            "owner": owner,
-            "idempotency_key": idempotency_key,
-        }
-        self.store.insert_job(job)
-        if state is EngineState.CONVERGED:
-            self.loop.submit(CancelJob(f"superseded by job {spec.job_id}"))
-        self.loop.submit(StartJob(spec))
-        return self.store.job(spec.job_id) or job
+    def start_job(
+        self, request: dict, owner: str, idempotency_key: str | None
+    ) -> tuple[dict, bool]:
+        """Start a servo job (request as the API's JobRequest dict): the stored job and whether
+        it is a replay of the job already started with this Idempotency-Key.
+
+        Starts are serialised: two requests racing with one key get one job (the second is the
+        replay), and a start while another job is queued (submitted, not yet taken up by the
+        control loop) is a ConflictError like a start while one runs."""
+        with self._start_lock:
+            if idempotency_key:
+                existing = self.store.job_by_idempotency_key(idempotency_key)
+                if existing is not None:
+                    return existing, True
+            snapshot = self.snapshot()
+            state = snapshot.state if snapshot is not None else EngineState.IDLE
+            if state in ACTIVE_STATES and state is not EngineState.CONVERGED:
+                raise ConflictError(f"job {snapshot.job_id} is running ({state.value})")
+            if self._pending_job is not None:
+                raise ConflictError(f"job {self._pending_job[0]} is queued")
+            spec = self._job_spec(request, snapshot)
+            job = {
+                "id": spec.job_id,
+                "spec": request,
+                "state": "queued",
+                "phase": "queued",
+                "reason": "waiting for the next control tick",
+                "created": time.time(),
+                "owner": owner,
+                "idempotency_key": idempotency_key,
+            }
+            self.store.insert_job(job)
+            self._pending_job = (spec.job_id, time.monotonic())
+            if state is EngineState.CONVERGED:
+                self.loop.submit(CancelJob(f"superseded by job {spec.job_id}"))
+            self.loop.submit(StartJob(spec))
+            return self.store.job(spec.job_id) or job, False
 
     def cancel_job(self, job_id: str) -> dict:
         """Cancel a job; ConflictError if it is not the active one."""
@@ -451,12 +471,30 @@ class EngineHost:
         snapshot = self.snapshot()
         if snapshot is None:
             return
+        self._settle_pending_job(snapshot)
         job_changed = snapshot.job_id is not None and snapshot.job_id != self._job_id
         if job_changed:
             self._begin_run(snapshot)
         if snapshot.state is not self._last_state or job_changed:
             self._on_state(snapshot)
             self._last_state = snapshot.state
+
+    def _settle_pending_job(self, snapshot: Snapshot) -> None:
+        """Forget the queued job once the loop has taken it up; fail it if the loop has not
+        within PENDING_JOB_TIMEOUT_S (the loop refused it: the log says why), so a refused
+        start never leaves a job queued for ever nor blocks the next start."""
+        with self._start_lock:
+            if self._pending_job is None:
+                return
+            job_id, submitted = self._pending_job
+            if snapshot.job_id == job_id:
+                self._pending_job = None
+            elif time.monotonic() - submitted > PENDING_JOB_TIMEOUT_S:
+                self._pending_job = None
+                reason = "the control loop did not start the job (see the log for why)"
+                fields = {"state": "failed", "phase": "refused", "reason": reason}
+                self.store.update_job(job_id, ended=time.time(), **fields)
+                self._event("job", {"job_id": job_id, **fields})
 
     def _begin_run(self, snapshot: Snapshot) -> None:
         if self._recorder is not None:
