@@ -7,7 +7,10 @@ acfr_samples) with the dataset README's rule: a detection matches a ground-truth
 centre distance is < 0.5 r_gt and |r - r_gt| < 0.35 r_gt, one-to-one, greedy by centre distance;
 apples cut by the image border are don't-care (a detection matched to one counts neither way).
 Prints a table, writes JSON (precision, recall, F1, mean centre and radius errors in px, median
-ms per image) and a picture of a few images with ground truth and detections. OpenCV runs on one
+ms per image) and a picture of a few images with ground truth and detections. The detector's
+errors are broken down: each missed apple by the stage after which no circle matched it
+(`detection_stages`), each false detection by where it lies (inside a missed apple, i.e. a
+visible fragment, inside a found one, beside one, or on the background). OpenCV runs on one
 thread by default, so the timings are single-core. A last row times the detector on 640 x 480
 frames (the Xtion's colour stream) with the radius range of the paper's working distances.
 """
@@ -20,6 +23,7 @@ import json
 import math
 import statistics
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -34,8 +38,10 @@ from server.bench_render import machine_info
 from server.engine.camera import CameraIntrinsics
 from server.engine.detector import (
     Candidate,
+    DetectionStages,
     DetectorConfig,
     detect_candidates,
+    detection_stages,
     plain_hough_baseline,
 )
 
@@ -73,6 +79,10 @@ class Tally:
     radius_errors_px: list[float] = field(default_factory=list)
     ms_per_image: list[float] = field(default_factory=list)
     per_image: dict[str, dict[str, int]] = field(default_factory=dict)
+    missed_at: Counter[str] = field(default_factory=Counter)
+    """Missed apples by the detector stage that lost them (see `miss_stage`)."""
+    false_kinds: Counter[str] = field(default_factory=Counter)
+    """False detections by where they lie (see `false_detection_kind`)."""
 
     def summary(self) -> dict[str, object]:
         """Precision, recall, F1, mean errors (px; None without matches), median ms, counts."""
@@ -91,6 +101,8 @@ class Tally:
             "mean_centre_error_px": _mean(self.centre_errors_px),
             "mean_radius_error_px": _mean(self.radius_errors_px),
             "median_ms_per_image": statistics.median(self.ms_per_image),
+            "missed_apples_by_stage": dict(self.missed_at),
+            "false_detections_by_kind": dict(self.false_kinds),
             "per_image": self.per_image,
         }
 
@@ -182,6 +194,70 @@ def score_image(
     return matches
 
 
+def _any_matches(circles_px: np.ndarray, truth: GroundTruth) -> bool:
+    """Whether any circle (N x 3 px) is within the matching tolerances of the truth."""
+    distance = np.hypot(circles_px[:, 0] - truth.x_px, circles_px[:, 1] - truth.y_px)
+    radius_error = np.abs(circles_px[:, 2] - truth.r_px)
+    return bool(
+        (
+            (distance < CENTRE_TOLERANCE * truth.r_px)
+            & (radius_error < RADIUS_TOLERANCE * truth.r_px)
+        ).any()
+    )
+
+
+def miss_stage(stages: DetectionStages, truth: GroundTruth) -> str:
+    """The first detector stage after which no circle matched a missed apple."""
+    if not _any_matches(stages.hough_px, truth):
+        return "no Hough circle"
+    if not _any_matches(stages.prefiltered_px, truth):
+        return "not refined (prefilter)"
+    if not _any_matches(stages.refined_px, truth):
+        return "moved away by refinement"
+    if not _any_matches(stages.refined_px[stages.accepted], truth):
+        return "rejected on evidence"
+    return "suppressed by an overlapping circle"
+
+
+def false_detection_kind(detection: Candidate, truths: list[GroundTruth], found: set[int]) -> str:
+    """Where a false detection lies: inside an annotated apple (its centre within the apple's
+    radius; then usually a visible fragment of a leaf-covered apple), beside one (within 1.5
+    radii), or on the background. ``found`` holds the indices of the truths that were matched."""
+    nearest, relative = None, math.inf
+    for j, truth in enumerate(truths):
+        distance = math.hypot(detection.x_px - truth.x_px, detection.y_px - truth.y_px)
+        if distance / truth.r_px < relative:
+            nearest, relative = j, distance / truth.r_px
+    if nearest is None or relative >= 1.5:
+        return "background"
+    if relative >= 1.0:
+        return "beside an apple"
+    if truths[nearest].touches_border:
+        return "inside a border apple"
+    return "inside a found apple" if nearest in found else "inside a missed apple"
+
+
+def tally_errors(
+    tally: Tally,
+    stages: DetectionStages | None,
+    detections: list[Candidate],
+    truths: list[GroundTruth],
+    matches: list[tuple[int, int, float]],
+) -> None:
+    """Count the image's missed apples by stage (when the stages are known) and its false
+    detections by kind."""
+    matched_detections = {i for i, _, _ in matches}
+    found = {j for _, j, _ in matches}
+    for i, detection in enumerate(detections):
+        if i not in matched_detections:
+            tally.false_kinds[false_detection_kind(detection, truths, found)] += 1
+    if stages is None:
+        return
+    for j, truth in enumerate(truths):
+        if j not in found and not truth.touches_border:
+            tally.missed_at[miss_stage(stages, truth)] += 1
+
+
 def timed(method: Method, image: np.ndarray, config: DetectorConfig) -> tuple[list, float]:
     """The method's detections and its wall time (ms)."""
     start = time.perf_counter()
@@ -218,6 +294,8 @@ def evaluate_dataset(dataset_dir: Path, console: Console) -> tuple[dict[str, dic
             detections, ms = timed(method, image, config)
             tallies[method_name].ms_per_image.append(ms)
             matches = score_image(tallies[method_name], image_name, detections, truths)
+            stages = detection_stages(image, config) if method_name == "detector" else None
+            tally_errors(tallies[method_name], stages, detections, truths, matches)
             if method_name == "detector":
                 drawn.append(Drawn(image_name, image, truths, detections, matches))
     return {name: tally.summary() for name, tally in tallies.items()}, drawn
@@ -320,6 +398,12 @@ def print_table(console: Console, results: dict[str, dict[str, dict]]) -> None:
                 f"{m['median_ms_per_image']:.1f}",
             )
     console.print(table)
+    for dataset, methods in results.items():
+        m = methods["detector"]
+        missed = ", ".join(f"{n} {k}" for k, n in m["missed_apples_by_stage"].items())
+        false = ", ".join(f"{n} {k}" for k, n in m["false_detections_by_kind"].items())
+        console.print(f"{dataset} detector, missed apples: {missed or 'none'}")
+        console.print(f"{dataset} detector, false detections: {false or 'none'}")
 
 
 def main(argv: list[str] | None = None) -> int:

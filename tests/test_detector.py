@@ -13,6 +13,7 @@ from server.engine.detector import (
     Candidate,
     DetectorConfig,
     detect_candidates,
+    detection_stages,
     plain_hough_baseline,
     projected_radius_range_px,
 )
@@ -271,3 +272,32 @@ def test_apple_behind_a_leaf_is_found_with_its_whole_circle(leaf_px) -> None:
     draw_apple(image, *apple, RED_BGR)
     occlude(image, leaf_px)
     assert_found(detect_candidates(image, CONFIG), *apple)
+
+
+def _has_circle_near(circles_px: np.ndarray, x_px: float, y_px: float, r_px: float) -> bool:
+    distance = np.hypot(circles_px[:, 0] - x_px, circles_px[:, 1] - y_px)
+    return bool(((distance < 0.25 * r_px) & (np.abs(circles_px[:, 2] - r_px) < 0.2 * r_px)).any())
+
+
+def test_stages_show_where_a_mostly_hidden_apple_was_dropped() -> None:
+    """An apple with 60 % of its outline behind a leaf still gets a Hough circle and a refined
+    one, but is rejected on evidence (the outline support is below the half the detector
+    demands); an unhidden apple of the same image passes every stage."""
+    image = leafy_background(480, 640, seed=4)
+    visible, hidden = (200.0, 240.0, 50.0), (450.0, 240.0, 50.0)
+    draw_apple(image, *visible, RED_BGR)
+    draw_apple(image, *hidden, RED_BGR)
+    x, y, r = hidden
+    hidden_angles = np.radians(np.linspace(-108.0, 108.0, 25))  # 60 % of the outline
+    occlude(
+        image,
+        [(int(x), int(y))]
+        + [(int(x + 1.5 * r * math.cos(a)), int(y + 1.5 * r * math.sin(a))) for a in hidden_angles],
+    )
+    stages = detection_stages(image, CONFIG)
+    assert _has_circle_near(stages.hough_px, *hidden)
+    assert _has_circle_near(stages.refined_px, *hidden)
+    assert not _has_circle_near(stages.refined_px[stages.accepted], *hidden)
+    assert _has_circle_near(stages.refined_px[stages.accepted], *visible)
+    assert_found(stages.candidates, *visible)
+    assert all(not is_near_any(c, [hidden]) for c in stages.candidates)

@@ -640,39 +640,70 @@ def _hough_clusters(
     return _cluster_passes(circles)
 
 
+@dataclass(frozen=True)
+class DetectionStages:
+    """What each stage of the search kept (circles as N x 3 arrays of x, y, r in px): where a
+    missed apple was lost, for benchmarks and for showing an operator why nothing was found."""
+
+    hough_px: np.ndarray
+    """Merged Hough circles of every band and pass."""
+    prefiltered_px: np.ndarray
+    """The Hough circles worth refining (an outline on enough of the rim)."""
+    refined_px: np.ndarray
+    """The prefiltered circles after refinement, one per prefiltered circle."""
+    accepted: np.ndarray
+    """Which refined circles have the evidence of an apple (bool per refined circle)."""
+    candidates: list[Candidate]
+    """The accepted circles after overlap suppression, best score first: the result."""
+
+
+_NO_CIRCLES = np.zeros((0, 3))
+
+
+def _stages_up_to(hough: np.ndarray, prefiltered: np.ndarray = _NO_CIRCLES) -> DetectionStages:
+    """The stages of a search that ended early (nothing refined)."""
+    return DetectionStages(hough, prefiltered, _NO_CIRCLES, np.zeros(0, dtype=bool), [])
+
+
 def detect_candidates(image_bgr: np.ndarray, config: DetectorConfig) -> list[Candidate]:
     """Possible target apples in the whole image, best score first.
 
     Raises ValueError for input that is not a non-empty H x W x 3 uint8 array; returns an empty
     list for an image without usable content (see the module docstring).
     """
+    return detection_stages(image_bgr, config).candidates
+
+
+def detection_stages(image_bgr: np.ndarray, config: DetectorConfig) -> DetectionStages:
+    """`detect_candidates` with what every stage kept (see `DetectionStages`)."""
     _validate_image(image_bgr)
     image_bgr = np.ascontiguousarray(image_bgr)
     height, width = image_bgr.shape[:2]
     max_radius = min(config.max_radius_px, max(height, width) / 2.0)
     if max_radius < config.min_radius_px:
-        return []
+        return _stages_up_to(_NO_CIRCLES)
     membership = fruit_probability(image_bgr)
     clusters = _hough_clusters(membership, config, max_radius)
     if not clusters:
-        return []
+        return _stages_up_to(_NO_CIRCLES)
     circles = np.array([(c.x_px, c.y_px, c.r_px) for c in clusters], dtype=np.float64)
     passes = np.array([len(c.passes) for c in clusters], dtype=np.float64)
     deepest_level = int(_octave(np.array([max_radius]), PREFILTER_RADIUS_PX)[0]) + 1
     pyramid = _pyramid(membership, deepest_level)
     worth = _prefilter(pyramid, circles, config.min_edge_drop)
-    circles, passes = circles[worth], passes[worth]
-    if not len(circles):
-        return []
-    refined, evidence = _refine(pyramid, circles, config.min_edge_drop)
-    pass_evidence = np.minimum(1.0, passes / len(config.boundary_fractions))
+    if not worth.any():
+        return _stages_up_to(circles)
+    refined, evidence = _refine(pyramid, circles[worth], config.min_edge_drop)
+    pass_evidence = np.minimum(1.0, passes[worth] / len(config.boundary_fractions))
     scores = _scores(evidence, pass_evidence)
     accepted = _accepted(refined, evidence, config, max_radius)
     candidates = [
         Candidate(float(x), float(y), float(r), float(score))
         for (x, y, r), score in zip(refined[accepted], scores[accepted], strict=True)
     ]
-    return _suppress_overlaps(candidates)
+    return DetectionStages(
+        circles, circles[worth], refined, accepted, _suppress_overlaps(candidates)
+    )
 
 
 def plain_hough_baseline(
