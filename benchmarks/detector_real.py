@@ -43,6 +43,7 @@ from server.engine.detector import (
     detect_candidates,
     detection_stages,
     plain_hough_baseline,
+    warm_chroma_of,
 )
 
 DATASETS = ("fuji_sfm", "acfr_samples")
@@ -258,6 +259,97 @@ def tally_errors(
             tally.missed_at[miss_stage(stages, truth)] += 1
 
 
+SEPARABILITY_SAMPLES = 3000
+"""Apple and background pixels drawn per image for the colour separability."""
+LAB_BINS = (32, 32, 8)
+"""Histogram bins of a*, b* and L* (8-bit Lab) for the learned colour classifier."""
+
+
+def _auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """Area under the ROC curve: the probability that a random apple pixel scores above a
+    random background pixel (Mann-Whitney U over the pooled ranks)."""
+    pooled = np.concatenate([positive, negative])
+    ranks = np.empty(len(pooled))
+    ranks[pooled.argsort(kind="stable")] = np.arange(len(pooled))
+    u = ranks[: len(positive)].sum() - len(positive) * (len(positive) - 1) / 2
+    return float(u / (len(positive) * len(negative)))
+
+
+def _sample_pixels(
+    image: np.ndarray, truths: list[GroundTruth], rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """8-bit Lab values of random apple pixels (inside 0.8 r of an annotated apple) and
+    background pixels (beyond 1.1 r of every apple), SEPARABILITY_SAMPLES of each; None if the
+    image has no pixel of one kind."""
+    height, width = image.shape[:2]
+    apple = np.zeros((height, width), np.uint8)
+    background = np.full((height, width), 255, np.uint8)
+    for truth in truths:
+        centre = (round(truth.x_px), round(truth.y_px))
+        cv2.circle(apple, centre, round(0.8 * truth.r_px), 255, -1)
+        cv2.circle(background, centre, round(1.1 * truth.r_px), 0, -1)
+    lab = cv2.cvtColor(image, cv2.COLOR_BGR2LAB).reshape(-1, 3)
+    pools = [np.flatnonzero(mask.ravel()) for mask in (apple, background)]
+    if not all(len(pool) for pool in pools):
+        return None
+    picked = [rng.choice(pool, SEPARABILITY_SAMPLES) for pool in pools]
+    return lab[picked[0]], lab[picked[1]]
+
+
+def _lab_histogram(lab: np.ndarray) -> np.ndarray:
+    """Counts of 8-bit Lab pixels (N x 3) in LAB_BINS bins of (a*, b*, L*)."""
+    bins = [np.linspace(0, 256, n + 1) for n in LAB_BINS]
+    histogram, _ = np.histogramdd(lab[:, [1, 2, 0]].astype(np.float64), bins=bins)
+    return histogram
+
+
+def _lab_bin(lab: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Index of each 8-bit Lab pixel's (N x 3) `_lab_histogram` bin."""
+    return tuple(
+        lab[:, channel] // (256 // n) for channel, n in zip((1, 2, 0), LAB_BINS, strict=True)
+    )
+
+
+def colour_separability(dataset_dir: Path, seed: int = 0) -> dict[str, float]:
+    """How well colour alone tells apple pixels from background pixels (median per-image AUC):
+    the warm chroma the detector works on, and a Lab histogram classifier (likelihood ratio of
+    apple to background colour) trained on the other images (leave one image out). If the
+    learned classifier does no better than the fixed axis, no per-pixel colour rule will, and
+    the detector's remaining errors need a cue beyond colour. Apple discs include the leaves
+    over them, so neither reaches 1."""
+    rng = np.random.default_rng(seed)
+    samples = []
+    for name, truths in sorted(load_ground_truth(dataset_dir).items()):
+        image = cv2.imread(str(dataset_dir / "images" / name), cv2.IMREAD_COLOR)
+        pixels = None if image is None else _sample_pixels(image, truths, rng)
+        if pixels is not None:
+            samples.append(pixels)
+    histograms = [(_lab_histogram(a), _lab_histogram(b)) for a, b in samples]
+    apple_total = sum(h[0] for h in histograms)
+    background_total = sum(h[1] for h in histograms)
+    warm, learned = [], []
+    for (apple, background), (apple_h, background_h) in zip(samples, histograms, strict=True):
+        apple_rest = apple_total - apple_h
+        background_rest = background_total - background_h
+        apple_rest = apple_rest / apple_rest.sum()
+        background_rest = background_rest / background_rest.sum()
+        ratio = apple_rest / (apple_rest + background_rest + 1e-12)
+        learned.append(_auc(ratio[_lab_bin(apple)], ratio[_lab_bin(background)]))
+        warm.append(_auc(*(_warm_chroma_of_lab(lab) for lab in (apple, background))))
+    return {
+        "images": len(samples),
+        "warm_chroma_auc": float(np.median(warm)),
+        "learned_lab_histogram_auc": float(np.median(learned)),
+    }
+
+
+def _warm_chroma_of_lab(lab: np.ndarray) -> np.ndarray:
+    """The detector's warm chroma of 8-bit Lab pixels (N x 3)."""
+    return warm_chroma_of(
+        lab[:, 1].astype(np.float32) - 128.0, lab[:, 2].astype(np.float32) - 128.0
+    )
+
+
 def timed(method: Method, image: np.ndarray, config: DetectorConfig) -> tuple[list, float]:
     """The method's detections and its wall time (ms)."""
     start = time.perf_counter()
@@ -427,6 +519,13 @@ def main(argv: list[str] | None = None) -> int:
         picture += pick_for_picture(drawn, 4 if name == "fuji_sfm" else 2)
         frames += [entry.image for entry in drawn] if name == "fuji_sfm" else []
     print_table(console, results)
+    separability = {name: colour_separability(args.data / name) for name in present}
+    for name, figures in separability.items():
+        console.print(
+            f"{name} colour separability (median AUC per image): warm chroma "
+            f"{figures['warm_chroma_auc']:.3f}, Lab histogram learned on the other images "
+            f"{figures['learned_lab_histogram_auc']:.3f}"
+        )
     servo = time_servo_frames(frames, args.servo_repeats) if frames else None
     if servo:
         console.print(
@@ -443,6 +542,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(),
         "results": results,
         "servo_frame_640x480": servo,
+        "colour_separability": separability,
     }
     args.json_out.parent.mkdir(parents=True, exist_ok=True)
     args.json_out.write_text(json.dumps(report, indent=2) + "\n")

@@ -1,18 +1,26 @@
 """The tracker on every built-in scenario (scripted approach, ground truth from the simulator).
 
-    .venv/bin/python benchmarks/tracker_scenarios.py [--out benchmarks/results]
+    .venv/bin/python benchmarks/tracker_scenarios.py [--out benchmarks/results] [--repeats 3]
 
 Prints a table and writes ``tracker_scenarios.json``: per scenario whether the right apple was
 selected and in how many cycles, identity switches, lost frames, median centre and radius error,
-and the tracking time per frame (p50, p99) beside the full-image acquisition time.
+and the tracking time per frame (p50, p99) beside the full-image acquisition time. Each scenario
+runs ``--repeats`` times (the runs are seeded and score identically); timings are the median
+over the runs. A reference workload (`reference_workload`) is timed on every frame next to the
+tracker: the tracker's p50 over the reference's is the machine-independent figure, as this
+shared VM's speed drifts by tens of percent between identical runs. OpenCV runs on one thread
+by default (``--threads``), so the timings are single-core.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 from pathlib import Path
 
+import cv2
+import numpy as np
 from rich.console import Console
 from rich.progress import track
 from rich.table import Table
@@ -34,7 +42,35 @@ COLUMNS = (
     ("ms_per_frame_p50", "track p50 ms"),
     ("ms_per_frame_p99", "track p99 ms"),
     ("acquisition_ms_p50", "acquire p50 ms"),
+    ("reference_ms_p50", "reference ms"),
+    ("tracking_per_reference", "track / ref"),
 )
+TIMING_KEYS = (
+    "ms_per_frame_p50",
+    "ms_per_frame_p99",
+    "acquisition_ms_p50",
+    "reference_ms_p50",
+)
+
+
+def reference_workload(image_bgr: np.ndarray) -> None:
+    """One full-frame colour pass: Lab conversion and a 1-pixel Gaussian blur of the 640 x 480
+    frame, the per-pixel work the tracker does on its ROI only."""
+    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB)
+    cv2.GaussianBlur(lab, (0, 0), 1.0)
+
+
+def median_timings(runs: list[dict]) -> dict:
+    """The first run's summary with each timing replaced by its median over the runs, and the
+    tracking p50 over the reference p50."""
+    summary = dict(runs[0])
+    for key in TIMING_KEYS:
+        values = [run[key] for run in runs if run[key] is not None]
+        summary[key] = statistics.median(values) if values else None
+    tracking, reference = summary["ms_per_frame_p50"], summary["reference_ms_p50"]
+    summary["tracking_per_reference"] = tracking / reference if tracking and reference else None
+    summary["repeats"] = len(runs)
+    return summary
 
 
 def _cell(value) -> str:
@@ -46,20 +82,29 @@ def _cell(value) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--repeats", type=int, default=3, help="runs per scenario (default 3)")
+    parser.add_argument("--threads", type=int, default=1, help="OpenCV threads (default 1)")
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
+    cv2.setNumThreads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     kinematics = MicoKinematics(urdf_xml())
     summaries = {}
     for name in track(builtin_names(), description="tracking every scenario"):
-        summaries[name] = run_tracking(load_world(name, kinematics), kinematics).summary
+        runs = [
+            run_tracking(load_world(name, kinematics), kinematics, reference=reference_workload)
+            for _ in range(args.repeats)
+        ]
+        summaries[name] = median_timings([run.summary for run in runs])
     table = Table(title="tracker along the scripted approach, against ground truth")
     table.add_column("scenario")
     for _, title in COLUMNS:
         table.add_column(title, justify="right")
     for name, summary in summaries.items():
         table.add_row(name, *(_cell(summary[key]) for key, _ in COLUMNS))
-    Console(width=170).print(table)
-    report = {"machine": machine_info(), "results": summaries}
+    Console(width=200).print(table)
+    report = {"machine": machine_info(), "opencv_threads": args.threads, "results": summaries}
     (args.out / "tracker_scenarios.json").write_text(json.dumps(report, indent=2) + "\n")
 
 

@@ -134,8 +134,13 @@ def run_tracking(
     script: ApproachScript | None = None,
     tracker_config: TrackerConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
+    reference: Callable[[np.ndarray], object] | None = None,
 ) -> TrackingRun:
     """Run the paper's tracker along the script and score it against ground truth.
+
+    ``reference``, if given, is a fixed workload timed on every frame right after the tracker:
+    on a shared machine whose speed drifts, the tracker's time over the reference's, measured
+    side by side, is the figure that does not drift.
 
     The detector runs once on the first frame before the timed cycles: the first call in a
     process pays OpenCV's and NumPy's one-off set-up (160 ms against 21 ms for the next on a
@@ -159,6 +164,7 @@ def run_tracking(
         result = tracker.process(frame.image_bgr, frame.stamp_s)
         elapsed_ms = (time.perf_counter() - started) * 1e3
         _record(series, frame, result, elapsed_ms, world.target_id)
+        series["reference_ms"].append(_timed_ms(reference, frame.image_bgr))
     return TrackingRun(_summarise(series, world), series)
 
 
@@ -171,7 +177,17 @@ _SERIES_KEYS = (
     "radius_err_pct",
     "true_visible_fraction",
     "cycles",
+    "reference_ms",
 )
+
+
+def _timed_ms(workload: Callable[[np.ndarray], object] | None, image: np.ndarray) -> float:
+    """Wall time (ms) of the workload on the image; NaN without a workload."""
+    if workload is None:
+        return float("nan")
+    started = time.perf_counter()
+    workload(image)
+    return (time.perf_counter() - started) * 1e3
 
 
 def _record(series, frame, result, elapsed_ms, target_id) -> None:
@@ -241,6 +257,7 @@ def _summarise(series: dict[str, list], world: SimWorld) -> dict:
         "ms_per_frame_p50": _percentile(tracking_ms, 50),
         "ms_per_frame_p99": _percentile(tracking_ms, 99),
         "acquisition_ms_p50": _percentile(acquiring_ms, 50),
+        "reference_ms_p50": _percentile(series["reference_ms"], 50),
         "min_true_visible_fraction": float(np.min(series["true_visible_fraction"])),
     }
 
