@@ -212,3 +212,41 @@ def test_wrong_token_is_refused(live, browser):
     page.wait_for_function("document.querySelector('#signin-error').textContent.length > 0")
     assert "unknown" in page.inner_text("#signin-error")
     page.close()
+
+
+def test_decision_overlay_blends_d_over_the_camera_image(live, browser):
+    """Ticking D paints the decision matrix over the video: where D exceeds T (the tracked
+    apple's reinforced evidence) the pixel becomes the overlay's red at alpha 200/255 over
+    the camera's pixel, worked out by hand from the pixel read before the overlay."""
+    base, tokens = live
+    headers = {"Authorization": f"Bearer {tokens['observer']}"}
+    page = _sign_in(browser, base, tokens["observer"])
+    page.wait_for_function("window.orchardMetrics.framesShown > 5", timeout=20_000)
+    decision = httpx.get(f"{base}/api/v1/decision", headers=headers).json()
+    values = decision["values"]
+    peak = max(v for row in values for v in row)
+    assert peak > 1.0, "no apple is tracked: nothing above the threshold to paint"
+    row, col = next(
+        (r, c) for r, cells in enumerate(values) for c, v in enumerate(cells) if v == peak
+    )
+    x, y = (col + 0.5) * decision["cell_px"], (row + 0.5) * decision["cell_px"]
+    read = (
+        f"Array.from(document.getElementById('camera').getContext('2d')"
+        f".getImageData({x}, {y}, 1, 1).data)"
+    )
+    before = page.evaluate(read)
+    page.check("#show-decision")
+    page.wait_for_function("state.decision !== null && state.decision.rows === 60", timeout=5_000)
+    shown = page.evaluate("window.orchardMetrics.framesShown")
+    page.wait_for_function(f"window.orchardMetrics.framesShown > {shown + 3}", timeout=5_000)
+    after = page.evaluate(read)
+    alpha = 200 / 255
+    expected = [(1 - alpha) * b + alpha * o for b, o in zip(before[:3], (255, 40, 0), strict=True)]
+    assert all(abs(a - e) <= 12 for a, e in zip(after[:3], expected, strict=True)), (
+        before,
+        after,
+        expected,
+    )
+    _shot(page, "7-decision-matrix")
+    page.uncheck("#show-decision")
+    page.close()

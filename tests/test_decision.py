@@ -135,3 +135,31 @@ def test_reinforce_fades_old_evidence() -> None:
     matrix.reinforce(100.0, 100.0, 20.0, decay=0.5)
     assert matrix.values[240, 320] == pytest.approx(0.125)
     assert matrix.values[100, 100] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_display_shows_the_peak_over_the_threshold_where_it_is() -> None:
+    """The operator's view of D: the prior's peak, worked out by hand as prior_amplitude / T,
+    in the 8 px cell that holds the expected point; and a cell reaches 1 in the cycle the
+    selection happens, not before."""
+    config = DecisionConfig(downsample=1, prior_amplitude=0.25)
+    matrix = DecisionMatrix(640, 480, config)
+    matrix.reset(Expectation(100.0, 200.0, 20.0))
+    shown = matrix.display(8)
+    assert shown.shape == (60, 80) and not shown.flags.writeable
+    assert np.unravel_index(int(np.argmax(shown)), shown.shape) == (200 // 8, 100 // 8)
+    assert shown.max() == pytest.approx(0.25 / config.threshold, rel=1e-6)
+    target = Circle(100.0, 200.0, 20.0)
+    for _ in range(8):
+        selection = matrix.update([target])
+        assert (matrix.display(8).max() > 1.0) == (selection is not None)
+        if selection is not None:
+            break
+    assert selection is not None
+
+
+def test_display_covers_an_image_whose_size_is_not_a_multiple_of_the_cell() -> None:
+    matrix = DecisionMatrix(642, 481, DecisionConfig(downsample=2))
+    matrix.reset(Expectation(641.0, 480.0, 10.0))
+    shown = matrix.display(8)
+    assert shown.shape == (61, 81)
+    assert np.unravel_index(int(np.argmax(shown)), shown.shape) == (60, 80)

@@ -11,6 +11,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -78,6 +79,7 @@ ROUTE_ROLES = [
     # (method, path, body, roles allowed past authorisation)
     ("GET", "/api/v1/status", None, {"observer", "operator", "planner", "admin"}),
     ("GET", "/api/v1/candidates", None, {"observer", "operator", "planner", "admin"}),
+    ("GET", "/api/v1/decision", None, {"observer", "operator", "planner", "admin"}),
     ("GET", "/api/v1/jobs", None, {"observer", "operator", "planner", "admin"}),
     ("GET", "/api/v1/runs", None, {"observer", "operator", "planner", "admin"}),
     ("GET", "/api/v1/logs", None, {"observer", "operator", "planner", "admin"}),
@@ -192,6 +194,29 @@ def test_job_from_post_to_converged_with_idempotency_and_run_record(server):
     )
     _problem(client.get(f"/api/v1/runs/{run['id']}/frames/..%2Fx.jpg", headers=operator), 404)
     client.delete("/api/v1/lease", headers=operator)
+
+
+def test_decision_matrix_peaks_on_the_tracked_apple(server):
+    """GET /decision: D / T on 8 px cells over the whole 640 x 480 image; while the tracker
+    follows an apple its reinforced evidence peaks (above T) in the cell of the apple's
+    centre, which the status reports independently as the observed features."""
+    client, tokens = server
+    observer = _auth(tokens["observer"])
+
+    def tracked():
+        status = client.get("/api/v1/status", headers=observer).json()
+        return status if status["tracker_state"] == "TRACKING" else None
+
+    status = _wait(tracked, 20.0)
+    assert status is not None
+    decision = client.get("/api/v1/decision", headers=observer).json()
+    assert (decision["rows"], decision["cols"], decision["cell_px"]) == (60, 80, 8)
+    values = np.array(decision["values"])
+    assert values.shape == (60, 80) and np.isfinite(values).all() and values.min() >= 0.0
+    row, col = np.unravel_index(int(np.argmax(values)), values.shape)
+    x_px, y_px = status["features_px"][:2]
+    assert values.max() > 1.0
+    assert abs(col - x_px / 8) <= 2 and abs(row - y_px / 8) <= 2, ((row, col), (x_px, y_px))
 
 
 def test_deadman_stops_the_arm_when_the_heartbeat_stops(server):

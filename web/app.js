@@ -13,7 +13,7 @@ const state = {
   lastStreamAt: 0, lastVideoAt: 0, clockOffset: null, jobId: null,
   series: { t: [], e: [[], [], [], [], []], norm: [], v: [[], [], [], [], [], []] },
   lastSampleT: null, plotsReady: false,
-  logs: [], stream: null, video: null,
+  logs: [], stream: null, video: null, decision: null,
 };
 // what the browser tests read: frames shown and capture-to-display latency (ms)
 window.orchardMetrics = { framesShown: 0, latenciesMs: [], lastStatus: null };
@@ -217,6 +217,7 @@ function strokeEllipse(ctx, features, colour, width) {
 }
 
 function drawOverlays(ctx, status) {
+  if ($("show-decision").checked) drawDecision(ctx);
   ctx.font = "bold 15px system-ui";
   for (const c of status.candidates || []) {
     ctx.beginPath();
@@ -239,6 +240,45 @@ function drawOverlays(ctx, status) {
   }
   if (status.desired_features_px) strokeEllipse(ctx, status.desired_features_px, "#ff1010", 2.5);
   if (status.features_px) strokeEllipse(ctx, status.features_px, "#00e000", 2.5);
+}
+
+// ----- decision matrix overlay ------------------------------------------------------------
+
+const DECISION_PERIOD_MS = 500;
+
+// D / T as a heat map: transparent where there is no evidence, more opaque orange as D grows,
+// solid red where D > T (an apple there would be selected).
+function decisionImage(decision) {
+  const image = new ImageData(decision.cols, decision.rows);
+  decision.values.forEach((row, r) => row.forEach((value, c) => {
+    const i = 4 * (r * decision.cols + c);
+    const above = value >= 1;
+    image.data[i] = 255;
+    image.data[i + 1] = above ? 40 : 160;
+    image.data[i + 2] = 0;
+    image.data[i + 3] = Math.round(200 * Math.min(value, 1));
+  }));
+  return createImageBitmap(image);
+}
+
+async function loadDecision() {
+  if (!state.me || !$("show-decision").checked) return;
+  // polled: a failed poll (engine not ticking yet, connection lost) only hides the overlay
+  const response = await api("/decision").catch(() => null);
+  const decision = response && response.ok ? await response.json() : null;
+  state.decision = decision && decision.rows ? { ...decision, bitmap: await decisionImage(decision) } : null;
+}
+
+setInterval(loadDecision, DECISION_PERIOD_MS);
+$("show-decision").addEventListener("change", loadDecision);
+
+function drawDecision(ctx) {
+  const decision = state.decision;
+  if (!decision) return;
+  ctx.save();
+  ctx.imageSmoothingEnabled = true;
+  ctx.drawImage(decision.bitmap, 0, 0, decision.cols * decision.cell_px, decision.rows * decision.cell_px);
+  ctx.restore();
 }
 
 function imagePoint(event) {

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import time
 
+import numpy as np
 from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request, Response, status
 from fastapi.responses import FileResponse
 
@@ -154,6 +155,23 @@ def get_candidates(
             schemas.CandidateOut(id=c.candidate_id, x=c.x_px, y=c.y_px, r=c.r_px, score=c.score)
             for c in snapshot.candidates
         ],
+    )
+
+
+@targets.get("/decision", response_model=schemas.DecisionMap)
+def get_decision(request: Request, _: Principal = Depends(require("read"))) -> schemas.DecisionMap:
+    """The decision matrix of the latest processed frame (D / T per cell), so an operator
+    sees where evidence for an apple is building up and why one is (not yet) selected."""
+    snapshot = _snapshot(_host(request))
+    shown = snapshot.decision_map
+    values = [] if shown is None else np.round(shown.astype(np.float64), 3).tolist()
+    return schemas.DecisionMap(
+        image_seq=snapshot.image_seq,
+        tracker_state=snapshot.tracker_state,
+        cell_px=snapshot.decision_cell_px,
+        rows=len(values),
+        cols=len(values[0]) if values else 0,
+        values=values,
     )
 
 

@@ -143,6 +143,21 @@ class CandidateList(BaseModel):
     candidates: list[CandidateOut]
 
 
+class DecisionMap(BaseModel):
+    """The decision matrix D of the latest processed frame, for display (empty before the
+    first frame)."""
+
+    image_seq: int | None
+    tracker_state: str
+    cell_px: int = Field(description="side of one cell in image pixels")
+    rows: int
+    cols: int
+    values: list[list[float]] = Field(
+        description="D / T per cell, row-major from the image's top-left; >= 1 where the "
+        "decision matrix would select an apple"
+    )
+
+
 class LeaseHolder(BaseModel):
     token_id: str
     role: str

@@ -174,6 +174,21 @@ class DecisionMatrix:
         row, col = np.unravel_index(int(np.argmax(self.values)), self.values.shape)
         return float(self.values[row, col]), float(self._cols[col]), float(self._rows[row])
 
+    def display(self, cell_px: int) -> np.ndarray:
+        """D / T on square cells of about ``cell_px`` px (float32, read-only), each cell the
+        maximum of the grid cells it covers: small enough to send to an operator's screen several
+        times a second, and cells >= 1 are where an apple would be selected."""
+        factor = max(1, cell_px // self.config.downsample)
+        rows, cols = self.values.shape
+        padded = np.zeros((-(-rows // factor) * factor, -(-cols // factor) * factor))
+        padded[:rows, :cols] = self.values
+        blocks = padded.reshape(
+            padded.shape[0] // factor, factor, padded.shape[1] // factor, factor
+        )
+        shown = (blocks.max(axis=(1, 3)) / self.config.threshold).astype(np.float32)
+        shown.flags.writeable = False
+        return shown
+
     def value_at(self, x_px: float, y_px: float) -> float:
         """D at the grid cell containing an image point."""
         step = self.config.downsample

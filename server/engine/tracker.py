@@ -55,6 +55,8 @@ HUE_LEARNING_RATE = 0.2
 
 
 SATURATED_FRAME_MEAN_DN = 250.0
+DECISION_DISPLAY_CELL_PX = 8
+"""Cell size (px) of the decision matrix as shown to the operator: 80 x 60 cells at 640 x 480."""
 SKIN_LIKENESS_SOFTNESS = 0.3
 """Width of the likeness ramp as a share of its threshold (a soft edge, like the fruit
 membership's, so that sensor noise does not flip pixels)."""
@@ -234,6 +236,8 @@ class TrackResult:
     selection: Candidate | None = None
     awaiting_confirmation: bool = False
     cycles: int = 0
+    decision_map: np.ndarray | None = None
+    """D / T after this frame on cells of DECISION_DISPLAY_CELL_PX px (>= 1: selectable)."""
 
     @property
     def tracked(self) -> bool:
@@ -344,8 +348,8 @@ class AppleTracker:
         return True
 
     def decision_map(self) -> np.ndarray:
-        """D on its downsampled grid (for display)."""
-        return self.decision.values.copy()
+        """D / T on cells of DECISION_DISPLAY_CELL_PX px (see `DecisionMatrix.display`)."""
+        return self.decision.display(DECISION_DISPLAY_CELL_PX)
 
     def process(self, image_bgr: np.ndarray, t_s: float) -> TrackResult:
         """Run one cycle on a frame taken at t_s (s). Never raises for bad frames: they give LOST
@@ -741,4 +745,5 @@ class AppleTracker:
             selection=None if self._pending is None else self._pending.candidate,
             awaiting_confirmation=self._pending is not None,
             cycles=self.decision.cycles,
+            decision_map=self.decision_map(),
         )

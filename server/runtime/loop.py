@@ -40,7 +40,13 @@ from server.engine.controller import (
 from server.engine.detector import Candidate, DetectorConfig
 from server.engine.kinematics import MicoKinematics
 from server.engine.planning import AppleModel, joint_move_rates_deg_s, solve_ik, view_pose
-from server.engine.tracker import AppleTracker, TrackerConfig, TrackerState, TrackResult
+from server.engine.tracker import (
+    DECISION_DISPLAY_CELL_PX,
+    AppleTracker,
+    TrackerConfig,
+    TrackerState,
+    TrackResult,
+)
 from server.hardware.protocols import ArmDriver, ArmState, CameraDriver, Frame
 from server.runtime.snapshot import (
     ACTIVE_STATES,
@@ -658,6 +664,8 @@ class ServoLoop:
             arm_connected=arm_state is not None,
             arm_stamp_s=None if arm_state is None else arm_state.stamp_s,
             converged_at_s=None if job is None else job.converged_at_s,
+            decision_map=None if result is None else result.decision_map,
+            decision_cell_px=DECISION_DISPLAY_CELL_PX,
         )
 
     def _to_px(self, features: np.ndarray) -> np.ndarray:

@@ -96,6 +96,10 @@ class Snapshot:
     arm_connected: bool = True
     arm_stamp_s: float | None = None
     converged_at_s: float | None = None
+    decision_map: np.ndarray | None = None
+    """The decision matrix D / T of the latest processed frame, on cells of
+    ``decision_cell_px`` px (>= 1 where an apple would be selected)."""
+    decision_cell_px: int = 0
 
 
 @dataclass(frozen=True)
