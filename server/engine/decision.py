@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
+import cv2
 import numpy as np
 
 KERNEL_EXTENT_SIGMA = 3.0
@@ -179,13 +180,10 @@ class DecisionMatrix:
         maximum of the grid cells it covers: small enough to send to an operator's screen several
         times a second, and cells >= 1 are where an apple would be selected."""
         factor = max(1, cell_px // self.config.downsample)
-        rows, cols = self.values.shape
-        padded = np.zeros((-(-rows // factor) * factor, -(-cols // factor) * factor))
-        padded[:rows, :cols] = self.values
-        blocks = padded.reshape(
-            padded.shape[0] // factor, factor, padded.shape[1] // factor, factor
+        block_max = cv2.dilate(
+            self.values.astype(np.float32), np.ones((factor, factor), np.uint8), anchor=(0, 0)
         )
-        shown = (blocks.max(axis=(1, 3)) / self.config.threshold).astype(np.float32)
+        shown = block_max[::factor, ::factor] / np.float32(self.config.threshold)
         shown.flags.writeable = False
         return shown
 
