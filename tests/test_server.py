@@ -16,7 +16,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.api.app import ServerSettings, check_bind, create_app
-from server.runtime.host import HostSettings
+from server.runtime.host import PENDING_JOB_TIMEOUT_S, HostSettings
 
 SCENARIO = "indoor"
 
@@ -327,6 +327,28 @@ def test_racing_starts_give_one_job_and_no_server_error(tmp_path):
             )
         jobs = client.get("/api/v1/jobs", headers=operator).json()["jobs"]
         assert [j["id"] for j in jobs] == [job_id]
+
+
+def test_a_job_the_control_loop_never_takes_up_is_failed_not_left_queued(tmp_path):
+    """With the control loop's threads gone (a crashed loop), a start is accepted and
+    recorded, but the host fails the job after PENDING_JOB_TIMEOUT_S instead of leaving it
+    queued for ever, and the next start is not blocked by it."""
+    with running_server(tmp_path) as (client, tokens):
+        operator = _auth(tokens["operator"])
+        assert client.post("/api/v1/lease", headers=operator).status_code == 200
+        client.app.state.host.runner.close()
+        job = client.post("/api/v1/jobs", json={}, headers=operator)
+        assert job.status_code == 201, job.text
+        _problem(client.post("/api/v1/jobs", json={}, headers=operator), 409)
+
+        def settled():
+            stored = client.get(f"/api/v1/jobs/{job.json()['id']}", headers=operator).json()
+            return stored if stored["state"] != "queued" else None
+
+        stored = _wait(settled, PENDING_JOB_TIMEOUT_S + 3.0)
+        assert stored is not None and stored["state"] == "failed", stored
+        assert stored["phase"] == "refused" and "did not start" in stored["reason"]
+        assert client.post("/api/v1/jobs", json={}, headers=operator).status_code == 201
 
 
 def test_records_survive_a_restart_and_a_running_job_is_failed(tmp_path):
