@@ -190,8 +190,8 @@ class DecisionMatrix:
     def value_at(self, x_px: float, y_px: float) -> float:
         """D at the grid cell containing an image point."""
         step = self.config.downsample
-        row = int(np.clip(y_px // step, 0, self._rows.size - 1))
-        col = int(np.clip(x_px // step, 0, self._cols.size - 1))
+        row = int(min(max(y_px // step, 0), self._rows.size - 1))
+        col = int(min(max(x_px // step, 0), self._cols.size - 1))
         return float(self.values[row, col])
 
     def _add_kernel(self, x_px: float, y_px: float, sigma_px: float, amplitude: float) -> None:

@@ -213,7 +213,7 @@ def _required_iterations(inlier_ratio: float, config: RansacConfig) -> int:
     if all_inliers <= 0.0:
         return config.max_iterations
     needed = np.log(1.0 - config.confidence) / np.log(1.0 - all_inliers)
-    return int(np.clip(needed, config.iterations, config.max_iterations))
+    return int(min(max(needed, config.iterations), config.max_iterations))
 
 
 def conic_geometry(conics: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -42,6 +42,9 @@ from server.engine.ellipse_fit import EllipseFit, RansacConfig, ransac_ellipse, 
 from server.engine.features import Ellipse
 
 BLACK_FRAME_MEAN_DN = 4.0
+FRAME_CHECK_STRIDE_PX = 4
+"""The black / saturated frame test averages every 4th pixel of every 4th row: a sixteenth of
+the frame estimates its mean to well under a DN."""
 _OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 INNER_SAMPLE_PX = 3.0
 """How far inside a boundary point its colour is sampled (px)."""
@@ -254,7 +257,7 @@ def validate_frame(image_bgr: object, intrinsics: CameraIntrinsics) -> str | Non
         return f"frame has shape {image_bgr.shape}, expected {expected}"
     if image_bgr.dtype != np.uint8:
         return f"frame has dtype {image_bgr.dtype}, expected uint8"
-    mean = float(np.mean(cv2.mean(image_bgr)[:3]))
+    mean = float(image_bgr[::FRAME_CHECK_STRIDE_PX, ::FRAME_CHECK_STRIDE_PX].mean())
     if mean < BLACK_FRAME_MEAN_DN:
         return "frame is black"
     if mean > SATURATED_FRAME_MEAN_DN:
@@ -686,7 +689,7 @@ class AppleTracker:
             return self.config.membership_threshold
         midpoint = 0.5 * (float(np.median(inside)) + float(np.median(outside)))
         low, high = self.config.membership_threshold_range
-        return float(np.clip(midpoint, low, high))
+        return min(max(midpoint, low), high)
 
     def _target_boundary(
         self, contours, prior: Ellipse, size: tuple[int, int]
