@@ -1,10 +1,11 @@
-"""The tracker on every built-in scenario (scripted approach, ground truth from the simulator).
+"""The tracker on every scenario (scripted approach, ground truth from the simulator).
 
     .venv/bin/python benchmarks/tracker_scenarios.py [--out benchmarks/results] [--repeats 3]
 
-Prints a table and writes ``tracker_scenarios.json``: per scenario whether the right apple was
-selected and in how many cycles, identity switches, lost frames, median centre and radius error,
-and the tracking time per frame (p50, p99) beside the full-image acquisition time. Each scenario
+Prints a table and writes ``tracker_scenarios.json``: for every built-in scenario and then the
+field scenarios of ``scenarios/field/``, whether the right apple was selected and in how many
+cycles, identity switches, lost frames, median centre and radius error, and the tracking time
+per frame (p50, p99) beside the full-image acquisition time. Each scenario
 runs ``--repeats`` times (the runs are seeded and score identically); timings are the median
 over the runs. A reference workload (`reference_workload`) is timed on every frame next to the
 tracker: the tracker's p50 over the reference's is the machine-independent figure, as this
@@ -53,6 +54,16 @@ TIMING_KEYS = (
 )
 
 
+FIELD_DIR = Path(__file__).resolve().parents[1] / "scenarios" / "field"
+"""Field scenarios beyond the paper's experiments, benchmarked after the built-ins."""
+
+
+def scenario_sources() -> list[tuple[str, str]]:
+    """(row label, scenario name or path): the built-ins, then the field scenarios."""
+    field = [(f"{path.stem} (field)", str(path)) for path in sorted(FIELD_DIR.glob("*.toml"))]
+    return [(name, name) for name in builtin_names()] + field
+
+
 def reference_workload(image_bgr: np.ndarray) -> None:
     """One full-frame colour pass: Lab conversion and a 1-pixel Gaussian blur of the 640 x 480
     frame, the per-pixel work the tracker does on its ROI only."""
@@ -91,9 +102,9 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     kinematics = MicoKinematics(urdf_xml())
     summaries = {}
-    for name in track(builtin_names(), description="tracking every scenario"):
+    for name, source in track(scenario_sources(), description="tracking every scenario"):
         runs = [
-            run_tracking(load_world(name, kinematics), kinematics, reference=reference_workload)
+            run_tracking(load_world(source, kinematics), kinematics, reference=reference_workload)
             for _ in range(args.repeats)
         ]
         summaries[name] = median_timings([run.summary for run in runs])

@@ -137,7 +137,7 @@ class TargetConfig(_Section):
     """
 
     radius_m: Annotated[float, Field(ge=0.03, le=0.045)] = 0.038
-    variety: Literal["red", "yellow", "bicolour"] = "red"
+    variety: Literal["red", "yellow", "bicolour", "fuji"] = "red"
     start_distance_m: PositiveFloat = 0.5
     start_image_uv_px: Annotated[list[float], Field(min_length=2, max_length=2)] | None = None
     stem_dir: Vec3 = [0.0, 0.0, 1.0]
@@ -169,7 +169,7 @@ class AppleConfig(_Section):
 
     offset_m: Vec3
     radius_m: Annotated[float, Field(gt=0.0, le=0.08)] = 0.038
-    variety: Literal["red", "yellow", "bicolour"] = "red"
+    variety: Literal["red", "yellow", "bicolour", "fuji"] = "red"
     stem_dir: Vec3 = [0.0, 0.0, 1.0]
     texture_seed: int = 0
 

@@ -11,7 +11,7 @@ from typing import Literal
 
 import numpy as np
 
-AppleVariety = Literal["red", "yellow", "bicolour"]
+AppleVariety = Literal["red", "yellow", "bicolour", "fuji"]
 
 
 @dataclass(frozen=True)

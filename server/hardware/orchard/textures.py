@@ -37,6 +37,15 @@ ORANGE_BLUSH: Colour = (0.08, 0.28, 0.66)
 BICOLOUR_GROUND: Colour = (0.12, 0.50, 0.62)
 BLUSH_LIGHT: Colour = (0.07, 0.10, 0.58)
 BLUSH_DARK: Colour = (0.04, 0.04, 0.30)
+FUJI_GROUND: Colour = (0.18, 0.42, 0.16)
+"""Pale yellow-green, chosen so that the rendered ground (the `fuji` scenario's first frame) has a
+CIE Lab hue of about 89 deg and a chroma of about 25 like the unblushed skin of the Fuji apples
+in the real photographs (hue 80-110 deg, median chroma 22): barely warmer than a leaf, where the
+simulated bicolour ground is hue 70 deg, chroma 30 once rendered."""
+FUJI_BLUSH: Colour = (0.10, 0.12, 0.44)
+"""Pinkish red, Lab about (50, 32, 18)."""
+FUJI_BLUSH_DARK: Colour = (0.06, 0.06, 0.26)
+"""The blush's darker streaks, Lab about (38, 30, 14)."""
 LENTICEL: Colour = (0.33, 0.55, 0.62)
 RUSSET: Colour = (0.07, 0.18, 0.24)
 CALYX_BROWN: Colour = (0.04, 0.09, 0.11)
@@ -129,7 +138,12 @@ def apple_skin_texture(apple: AppleSpec) -> np.ndarray:
     streakiness = value_noise(shape, (3, 7), rng, wrap_x=True)
     azimuth_of_blush = np.float32(rng.uniform(0.0, 2.0 * np.pi))
     blush_side = np.cos(phi - azimuth_of_blush) * np.sqrt(np.maximum(np.sin(theta), 0.0))
-    painters = {"red": _red_skin, "yellow": _yellow_skin, "bicolour": _bicolour_skin}
+    painters = {
+        "red": _red_skin,
+        "yellow": _yellow_skin,
+        "bicolour": _bicolour_skin,
+        "fuji": _fuji_skin,
+    }
     albedo = painters[apple.variety](mottling, (streaks - 0.5) * streakiness, blush_side)
     gloss = np.clip(0.85 + 0.4 * (mottling - 0.5), 0.0, 1.0).astype(np.float32)
     lenticels = _lenticel_mask(shape, theta, rng)
@@ -170,6 +184,17 @@ def _bicolour_skin(mottling: np.ndarray, streaks: np.ndarray, blush_side: np.nda
     coverage = np.clip(blush * (0.8 + 0.8 * streaks) + 0.5 * striped, 0.0, 1.0)
     red = mix(BLUSH_LIGHT, BLUSH_DARK, np.clip(0.45 + 1.6 * streaks, 0.0, 1.0))
     return mix(BICOLOUR_GROUND, red, coverage)
+
+
+def _fuji_skin(mottling: np.ndarray, streaks: np.ndarray, blush_side: np.ndarray) -> np.ndarray:
+    """A Fuji-like apple: a pale yellow-green ground that is barely warmer than a leaf, and a
+    streaky pink blush over about half of it, fading into stripes on the shaded half."""
+    side = blush_side + 0.9 * (mottling - 0.5)
+    blush = smoothstep(-0.2, 0.5, side)
+    striped = smoothstep(0.02, 0.15, streaks) * smoothstep(-0.8, 0.0, side)
+    coverage = np.clip(blush * (0.6 + 0.8 * streaks) + 0.6 * striped, 0.0, 1.0)
+    red = mix(FUJI_BLUSH, FUJI_BLUSH_DARK, np.clip(0.4 + 1.6 * streaks, 0.0, 1.0))
+    return mix(FUJI_GROUND, red, coverage)
 
 
 def _lenticel_mask(
