@@ -2,15 +2,16 @@
 
     .venv/bin/python benchmarks/tracker_scenarios.py [--out benchmarks/results] [--repeats 3]
 
-Prints a table and writes ``tracker_scenarios.json``: for every built-in scenario and then the
-field scenarios of ``scenarios/field/``, whether the right apple was selected and in how many
-cycles, identity switches, lost frames, median centre and radius error, and the tracking time
-per frame (p50, p99) beside the full-image acquisition time. Each scenario
-runs ``--repeats`` times (the runs are seeded and score identically); timings are the median
-over the runs. A reference workload (`reference_workload`) is timed on every frame next to the
-tracker: the tracker's p50 over the reference's is the machine-independent figure, as this
-shared VM's speed drifts by tens of percent between identical runs. OpenCV runs on one thread
-by default (``--threads``), so the timings are single-core.
+Prints a table and writes ``tracker_scenarios.json`` and ``tracker_scenarios.png`` (errors over
+time): for every built-in scenario and then the field scenarios of ``scenarios/field/``,
+whether the right apple was selected and in how many cycles, identity switches, lost frames,
+median centre and radius error, and the tracking time per frame (p50, p99) beside the
+full-image acquisition time. Each scenario runs ``--repeats`` times (the runs are seeded and
+score identically); timings are the median over the runs. A reference workload
+(`reference_workload`) is timed on every frame next to the tracker: the tracker's p50 over the
+reference's is the machine-independent figure, as this shared VM's speed drifts by tens of
+percent between identical runs. OpenCV runs on one thread by default (``--threads``), so the
+timings are single-core.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import statistics
 from pathlib import Path
 
 import cv2
+import matplotlib.pyplot as plt
 import numpy as np
 from rich.console import Console
 from rich.progress import track
@@ -71,6 +73,34 @@ def reference_workload(image_bgr: np.ndarray) -> None:
     cv2.GaussianBlur(lab, (0, 0), 1.0)
 
 
+def plot_errors(series_by_name: dict[str, dict[str, list]], path: Path) -> None:
+    """Centre error (px) and radius error (%) against time for every scenario, with the frames
+    the tracker reported LOST marked: where along the approach a tracker drifts or drops out."""
+    figure, (centre, radius) = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    for name, series in series_by_name.items():
+        t = np.asarray(series["t_s"])
+        (line,) = centre.plot(t, series["centre_err_px"], label=name, linewidth=1.2)
+        radius.plot(t, series["radius_err_pct"], color=line.get_color(), linewidth=1.2)
+        lost = np.array([state == "LOST" for state in series["state"]])
+        if lost.any():
+            centre.plot(
+                t[lost],
+                np.zeros(lost.sum()),
+                "x",
+                color=line.get_color(),
+                transform=centre.get_xaxis_transform(),
+            )
+    centre.set_ylabel("centre error (px)")
+    centre.set_yscale("log")
+    centre.set_title("tracker along the scripted approach (x on the axis: a LOST frame)")
+    radius.set_ylabel("radius error (%)")
+    radius.set_xlabel("time (s)")
+    centre.legend(ncol=4, fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=90)
+    plt.close(figure)
+
+
 def median_timings(runs: list[dict]) -> dict:
     """The first run's summary with each timing replaced by its median over the runs, and the
     tracking p50 over the reference p50."""
@@ -102,12 +132,14 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     kinematics = MicoKinematics(urdf_xml())
     summaries = {}
+    series = {}
     for name, source in track(scenario_sources(), description="tracking every scenario"):
         runs = [
             run_tracking(load_world(source, kinematics), kinematics, reference=reference_workload)
             for _ in range(args.repeats)
         ]
         summaries[name] = median_timings([run.summary for run in runs])
+        series[name] = runs[0].series
     table = Table(title="tracker along the scripted approach, against ground truth")
     table.add_column("scenario")
     for _, title in COLUMNS:
@@ -117,6 +149,7 @@ def main() -> None:
     Console(width=200).print(table)
     report = {"machine": machine_info(), "opencv_threads": args.threads, "results": summaries}
     (args.out / "tracker_scenarios.json").write_text(json.dumps(report, indent=2) + "\n")
+    plot_errors(series, args.out / "tracker_scenarios.png")
 
 
 if __name__ == "__main__":
