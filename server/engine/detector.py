@@ -648,8 +648,8 @@ def _hough_clusters(
 
 @dataclass(frozen=True)
 class DetectionStages:
-    """What each stage of the search kept (circles as N x 3 arrays of x, y, r in px): where a
-    missed apple was lost, for benchmarks and for showing an operator why nothing was found."""
+    """What each stage of the search kept (circles as N x 3 arrays of x, y, r in px): tells at
+    which stage a missed apple was lost (the real-photograph benchmark's error breakdown)."""
 
     hough_px: np.ndarray
     """Merged Hough circles of every band and pass."""
