@@ -15,13 +15,7 @@ from server.engine.ellipse_fit import (
     ransac_ellipse,
 )
 from server.engine.features import Ellipse
-from server.engine.tracker import (
-    AppleTracker,
-    RoiColour,
-    TrackerConfig,
-    TrackerState,
-    own_colour_likeness,
-)
+from server.engine.tracker import AppleTracker, TrackerConfig, TrackerState
 
 INTRINSICS = CameraIntrinsics()
 RED_BGR = (30, 40, 200)
@@ -246,63 +240,3 @@ def test_an_apple_in_front_of_warm_bark_keeps_its_own_outline() -> None:
     with_skin, without_skin = centre_errors(0.35), centre_errors(0.0)
     assert len(with_skin) >= 8 and max(with_skin[-5:]) < 0.05
     assert np.median(without_skin) > 3.0 * np.median(with_skin)
-
-
-def _bgr_of_lab(lightness: float, a_star: float, b_star: float) -> np.ndarray:
-    lab = np.array([[[lightness * 2.55, a_star + 128, b_star + 128]]], np.uint8)
-    return cv2.cvtColor(lab, cv2.COLOR_LAB2BGR)[0, 0]
-
-
-def test_own_colour_likeness_by_hand() -> None:
-    """A colour's likeness is its share inside 0.8 of the radius over that share plus its share
-    in the 1.25-1.6 ring: orange fills half of both (0.5 / (0.5 + 0.5)), a pale yellow-green
-    only the inside (1), and leaf green, over the apple as well as around it, is never learned
-    (its hue is foliage's)."""
-    orange = _bgr_of_lab(60.0, 30.0, 45.0)
-    pale = _bgr_of_lab(75.0, -4.0, 22.0)
-    leaf = _bgr_of_lab(45.0, -30.0, 35.0)
-    image = np.empty((200, 200, 3), np.uint8)
-    image[:, :100] = orange
-    image[:, 100:] = leaf
-    rows, cols = np.ogrid[0:200, 0:200]
-    distance = np.sqrt((cols - 100.0) ** 2 + (rows - 100.0) ** 2)
-    image[(distance <= 55.0) & (cols >= 100)] = pale
-    image[85:115, 105:135] = leaf  # a leaf over the apple: more of it inside than pale skin
-    colour = RoiColour.of(image, 0, 0, 200, 200)
-    likeness = own_colour_likeness(colour, distance, 50.0)
-    assert likeness[100, 50] == pytest.approx(0.5, abs=0.03)  # orange
-    assert likeness[130, 120] == pytest.approx(1.0)  # pale yellow-green, inside only
-    assert likeness[10, 190] == 0.0 and likeness[100, 120] == 0.0  # leaf green, out and in
-
-
-def test_a_fuji_like_apple_is_fitted_to_its_whole_outline() -> None:
-    """Half of the drawn apple is pink blush, half a pale yellow-green that is barely warmer
-    than a leaf (Lab (75, -4, 22), the real Fuji photographs' ground colour): with the
-    target's own colours learned the fit stays on the drawn disc (the oracle) within 0.4 px,
-    several times closer than with the generic fruit colour and the skin model alone."""
-    blush, pale = _bgr_of_lab(50.0, 40.0, 22.0), _bgr_of_lab(75.0, -4.0, 22.0)
-    x, y, r = 321.3, 242.7, 60.0
-
-    def frame(k: int) -> np.ndarray:
-        image = leafy_background(10 + k).astype(np.float32)
-        disc = np.zeros(image.shape[:2], np.uint8)
-        cv2.circle(disc, (round(x * 16), round(y * 16)), round(r * 16), 255, -1, cv2.LINE_AA, 4)
-        skin = np.empty_like(image)
-        skin[:, : int(x)] = blush
-        skin[:, int(x) :] = pale
-        cover = (disc / 255.0)[..., None]
-        return (image * (1.0 - cover) + skin * cover).astype(np.uint8)
-
-    def centre_errors(own_colours: bool) -> list[float]:
-        tracker = make_tracker(own_colours=own_colours)
-        tracker.restart(x, y, r)
-        errors = []
-        for k in range(12):
-            result = tracker.process(frame(k), k / 30.0)
-            if result.tracked:
-                errors.append(float(np.hypot(result.ellipse_px.xc - x, result.ellipse_px.yc - y)))
-        return errors
-
-    with_own, without_own = centre_errors(True), centre_errors(False)
-    assert len(with_own) >= 10 and max(with_own[-5:]) < 0.4
-    assert np.median(without_own[-5:]) > 2.5 * np.median(with_own[-5:])

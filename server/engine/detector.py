@@ -169,13 +169,7 @@ def projected_radius_range_px(
 
 def lab_planes(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """CIE L* (0-100), a* and b* of a BGR image (float32)."""
-    return planes_of_lab(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB))
-
-
-def planes_of_lab(lab_8bit: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """CIE L* (0-100), a* and b* (float32) of OpenCV's 8-bit Lab (L* x 255 / 100, a* + 128,
-    b* + 128)."""
-    lab = lab_8bit.astype(np.float32)
+    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
     return lab[..., 0] * np.float32(100.0 / 255.0), lab[..., 1] - 128.0, lab[..., 2] - 128.0
 
 

@@ -34,8 +34,8 @@ from server.engine.detector import (
     DetectorConfig,
     detect_candidates,
     fruit_probability_of_chroma,
+    lab_planes,
     logistic,
-    planes_of_lab,
     warm_chroma_of,
 )
 from server.engine.ellipse_fit import EllipseFit, RansacConfig, ransac_ellipse, refine_to_edges
@@ -82,85 +82,6 @@ def hue_and_chroma_of(a_star: np.ndarray, b_star: np.ndarray) -> tuple[np.ndarra
     return np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
 
 
-OWN_COLOUR_BITS = (3, 5, 5)
-"""Bits of 8-bit L*, a* and b* that index the target's own-colour histogram: 8 x 32 x 32 bins of
-32 lightness units (of 255) by 8 a* and 8 b* units: a few thousand pixels fill it, and a pale
-yellow-green skin (Lab hue 80-100 deg) falls in other bins than a leaf (105-140 deg)."""
-OWN_COLOUR_INNER = 0.8
-OWN_COLOUR_RING = (1.25, 1.6)
-"""Where the target's colours are counted (inside 0.8 of the predicted radius) against its
-surroundings' (a ring of 1.25 to 1.6 radii: inside the ROI, clear of the outline)."""
-OWN_COLOUR_MIN_PIXELS = 50
-FOLIAGE_HUE_DEG = 105.0
-"""Lab hue (deg) from which colours are foliage's and never learned as the target's: in the
-real orchard photographs 80 % of the pixels away from apples have a hue of 100-140 deg, while
-apple skin, the pale ground of a Fuji included, lies between -20 and 100 deg. Without this
-bound a leaf in front of the apple, counted inside the outline more often than around it, is
-learned as apple (centre error at 50 % occlusion: 0.56 -> 8.9 px)."""
-OWN_COLOUR_HUE_RANGE_DEG = (-60.0, FOLIAGE_HUE_DEG)
-"""Hues a learned colour may have: the foliage bound above, sky blue (-120 to -70 deg) below."""
-OWN_COLOUR_MIN_CHROMA = 8.0
-"""Chroma (Lab units) below which a bin is grey (highlight, sky, bark in shade): not learned."""
-
-
-def colour_bins_of(lab_8bit: np.ndarray) -> np.ndarray:
-    """Flat index of each pixel's OWN_COLOUR_BITS bin (uint16) in 8-bit Lab."""
-    l_bits, a_bits, b_bits = OWN_COLOUR_BITS
-    lightness, a_star, b_star = cv2.split(lab_8bit)
-    index = np.right_shift(lightness, 8 - l_bits, dtype=np.uint16)
-    index <<= a_bits
-    index |= a_star >> (8 - a_bits)
-    index <<= b_bits
-    index |= b_star >> (8 - b_bits)
-    return index
-
-
-def _learnable_bins() -> np.ndarray:
-    """Which own-colour bins may be learned as the target's: by the hue and chroma of the bin's
-    centre (the foliage, sky and grey bounds above)."""
-    l_bits, a_bits, b_bits = OWN_COLOUR_BITS
-    a_centre = (np.arange(1 << a_bits) + 0.5) * (1 << (8 - a_bits)) - 128.0
-    b_centre = (np.arange(1 << b_bits) + 0.5) * (1 << (8 - b_bits)) - 128.0
-    a_grid, b_grid = np.meshgrid(a_centre, b_centre, indexing="ij")
-    hue = np.degrees(np.arctan2(b_grid, a_grid))
-    low, high = OWN_COLOUR_HUE_RANGE_DEG
-    allowed = (hue > low) & (hue < high) & (np.hypot(a_grid, b_grid) > OWN_COLOUR_MIN_CHROMA)
-    return np.broadcast_to(allowed, (1 << l_bits, *allowed.shape)).ravel()
-
-
-_LEARNABLE_BINS = _learnable_bins()
-
-
-def own_colour_likeness(
-    colour: RoiColour, distance_px: np.ndarray, radius_px: float
-) -> np.ndarray | None:
-    """Per pixel of the ROI, how much more often its colour occurs on the target than around it
-    (float32 in [0, 1]): a colour bin's share of the pixels within OWN_COLOUR_INNER of the
-    predicted outline over that share plus its share in the OWN_COLOUR_RING around it (the two
-    regions weighted equally: colour-histogram back-projection against the local background, as
-    in mean-shift tracking), zero for bins that are not learnable (`_learnable_bins`).
-    Learned afresh every frame from the ROI itself, it follows the apple's own colours,
-    including those the generic fruit colour misses (the pale yellow-green ground of a Fuji).
-    ``distance_px`` is each ROI pixel's distance to the predicted centre. None when either
-    region has fewer than OWN_COLOUR_MIN_PIXELS pixels (the ROI cut by the image border)."""
-    step = STATISTICS_STEP_PX
-    distance, bins = distance_px[::step, ::step], colour.colour_bin[::step, ::step]
-    inner = distance <= OWN_COLOUR_INNER * radius_px
-    ring = (distance >= OWN_COLOUR_RING[0] * radius_px) & (
-        distance <= OWN_COLOUR_RING[1] * radius_px
-    )
-    n_inner, n_ring = int(inner.sum()), int(ring.sum())
-    if n_inner < OWN_COLOUR_MIN_PIXELS or n_ring < OWN_COLOUR_MIN_PIXELS:
-        return None
-    n_bins = _LEARNABLE_BINS.size
-    on_target = np.bincount(bins[inner], minlength=n_bins) / n_inner
-    around = np.bincount(bins[ring], minlength=n_bins) / n_ring
-    seen = on_target + around
-    ratio = np.divide(on_target, seen, out=np.zeros(n_bins), where=seen > 0)
-    ratio = np.where(_LEARNABLE_BINS, ratio, 0.0).astype(np.float32)
-    return np.take(ratio, colour.colour_bin)
-
-
 @dataclass(frozen=True)
 class RoiColour:
     """The colour planes of an image crop (origin x0, y0 px in the image), converted once per
@@ -175,16 +96,12 @@ class RoiColour:
     """a* and b* on the detector's warm axis (`warm_chroma_of`)."""
     fruit: np.ndarray
     """Generic apple-colour membership (`fruit_probability`), unblurred."""
-    colour_bin: np.ndarray
-    """Each pixel's bin of the target's own-colour histogram (`colour_bins_of`, uint16)."""
 
     @classmethod
     def of(cls, image_bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> RoiColour:
-        lab = cv2.cvtColor(image_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2LAB)
-        lightness, a_star, b_star = planes_of_lab(lab)
+        lightness, a_star, b_star = lab_planes(image_bgr[y0:y1, x0:x1])
         warm = warm_chroma_of(a_star, b_star)
-        fruit = fruit_probability_of_chroma(warm)
-        return cls(x0, y0, lightness, a_star, b_star, warm, fruit, colour_bins_of(lab))
+        return cls(x0, y0, lightness, a_star, b_star, warm, fruit_probability_of_chroma(warm))
 
     def pixel_indices(self, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the crop's pixels nearest to image points (N, 2) px, clamped."""
@@ -279,10 +196,6 @@ class TrackerConfig:
     """Visible outline fraction an apple fitted at the expected point needs (the whole-image
     search asks for the detector's min_boundary_support, 0.5)."""
 
-    own_colours: bool = True
-    """Also count as the target's the colours seen more often on it than around it in each frame
-    (`own_colour_likeness`): the pale ground of a bicolour apple that the generic fruit colour
-    misses."""
     skin_saturation_fraction: float = 0.35
     """Once the target's skin colour is learned, a pixel counts as the target's only if its
     saturation along the skin's hue is at least this share of the skin's (see SkinColour)."""
@@ -671,14 +584,11 @@ class AppleTracker:
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
         colour = RoiColour.of(image_bgr, x0, y0, x1, y1)
+        membership = cv2.GaussianBlur(
+            self._target_membership(colour), (0, 0), self.config.membership_blur_px
+        )
         yy, xx = np.ogrid[y0:y1, x0:x1]
         distance = np.sqrt((xx - prior.xc) ** 2 + (yy - prior.yc) ** 2)
-        prior_radius = float(np.sqrt(prior.semi_major * prior.semi_minor))
-        membership = cv2.GaussianBlur(
-            self._target_membership(colour, distance, prior_radius),
-            (0, 0),
-            self.config.membership_blur_px,
-        )
         threshold = self._membership_threshold(membership, distance, prior)
         mask = (membership > threshold) & (distance <= roi.radius_px)
         mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, _OPENING_KERNEL)
@@ -716,27 +626,18 @@ class AppleTracker:
         other_hue = (chroma > MIN_CHROMA_FOR_HUE) & ((hue < low) | (hue > high))
         return points[~(fruit_like & other_hue)]
 
-    def _target_membership(
-        self, colour: RoiColour, distance_px: np.ndarray, radius_px: float
-    ) -> np.ndarray:
+    def _target_membership(self, colour: RoiColour) -> np.ndarray:
         """Apple-colour membership of the ROI's pixels (float32 in [0, 1]). Once the target's
         skin is learned: the generic fruit colour or warm saturation (for the shaded side, see
         FRUIT_SATURATION), weighted by how close their saturation along the skin's hue comes to
-        the skin's (see ``skin_saturation_fraction``), or, where it says more, how much more
-        often the pixel's colour is seen on the target than around it in this frame
-        (`own_colour_likeness`; ``distance_px`` from the predicted centre, ``radius_px`` the
-        predicted radius)."""
+        the skin's (see ``skin_saturation_fraction``)."""
         if self._skin is None:
             return colour.fruit
         fraction = self.config.skin_saturation_fraction
         likeness = self._skin.likeness(colour.lightness, colour.a_star, colour.b_star, fraction)
         warm = saturation_of(colour.warm_chroma, colour.lightness)
         shaded_fruit = logistic((warm - FRUIT_SATURATION) / FRUIT_SATURATION_SOFTNESS)
-        membership = np.maximum(colour.fruit, shaded_fruit) * likeness
-        if not self.config.own_colours:
-            return membership
-        own = own_colour_likeness(colour, distance_px, radius_px)
-        return membership if own is None else np.maximum(membership, own)
+        return np.maximum(colour.fruit, shaded_fruit) * likeness
 
     def _learn_skin(self, colour: RoiColour, ellipse: Ellipse) -> None:
         """Follow the target's skin colour from the inner part of the fitted outline (a
