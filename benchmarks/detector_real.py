@@ -310,18 +310,17 @@ def _lab_bin(lab: np.ndarray) -> tuple[np.ndarray, ...]:
     )
 
 
-def colour_separability(dataset_dir: Path, seed: int = 0) -> dict[str, float]:
+def colour_separability(drawn: list[Drawn], seed: int = 0) -> dict[str, float]:
     """How well colour alone tells apple pixels from background pixels (median per-image AUC):
     the warm chroma the detector works on, and a Lab histogram classifier (likelihood ratio of
     apple to background colour) trained on the other images (leave one image out). If the
     learned classifier does no better than the fixed axis, no per-pixel colour rule will, and
     the detector's remaining errors need a cue beyond colour. Apple discs include the leaves
-    over them, so neither reaches 1."""
+    over them, so neither reaches 1. ``drawn`` holds the dataset's images already read."""
     rng = np.random.default_rng(seed)
     samples = []
-    for name, truths in sorted(load_ground_truth(dataset_dir).items()):
-        image = cv2.imread(str(dataset_dir / "images" / name), cv2.IMREAD_COLOR)
-        pixels = None if image is None else _sample_pixels(image, truths, rng)
+    for entry in drawn:
+        pixels = _sample_pixels(entry.image, entry.truths, rng)
         if pixels is not None:
             samples.append(pixels)
     histograms = [(_lab_histogram(a), _lab_histogram(b)) for a, b in samples]
@@ -514,12 +513,13 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, dict[str, dict]] = {}
     picture: list[Drawn] = []
     frames: list[np.ndarray] = []
+    separability: dict[str, dict[str, float]] = {}
     for name in present:
         results[name], drawn = evaluate_dataset(args.data / name, console)
+        separability[name] = colour_separability(drawn)
         picture += pick_for_picture(drawn, 4 if name == "fuji_sfm" else 2)
         frames += [entry.image for entry in drawn] if name == "fuji_sfm" else []
     print_table(console, results)
-    separability = {name: colour_separability(args.data / name) for name in present}
     for name, figures in separability.items():
         console.print(
             f"{name} colour separability (median AUC per image): warm chroma "

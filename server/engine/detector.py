@@ -666,9 +666,9 @@ class DetectionStages:
 _NO_CIRCLES = np.zeros((0, 3))
 
 
-def _stages_up_to(hough: np.ndarray, prefiltered: np.ndarray = _NO_CIRCLES) -> DetectionStages:
-    """The stages of a search that ended early (nothing refined)."""
-    return DetectionStages(hough, prefiltered, _NO_CIRCLES, np.zeros(0, dtype=bool), [])
+def _stages_up_to(hough: np.ndarray) -> DetectionStages:
+    """The stages of a search that ended before refinement (nothing prefiltered)."""
+    return DetectionStages(hough, _NO_CIRCLES, _NO_CIRCLES, np.zeros(0, dtype=bool), [])
 
 
 def detect_candidates(image_bgr: np.ndarray, config: DetectorConfig) -> list[Candidate]:
