@@ -184,16 +184,23 @@ def logistic(ramp: np.ndarray) -> np.ndarray:
     return half
 
 
-def warm_chroma(image_bgr: np.ndarray) -> np.ndarray:
-    """Lab a* and b* projected on the `WARM_HUE_AXIS_DEG` axis (Lab units, float32)."""
-    _, a_star, b_star = lab_planes(image_bgr)
-    return warm_chroma_of(a_star, b_star)
-
-
 def warm_chroma_of(a_star: np.ndarray, b_star: np.ndarray) -> np.ndarray:
     """Lab a* and b* (float32 planes) projected on the `WARM_HUE_AXIS_DEG` axis."""
     axis = math.radians(WARM_HUE_AXIS_DEG)
     return a_star * np.float32(math.cos(axis)) + b_star * np.float32(math.sin(axis))
+
+
+def _fruit_ramp_of_lab_u8() -> np.ndarray:
+    """The 1 x 4 affine map from OpenCV's 8-bit Lab (L, a* + 128, b* + 128) to the fruit ramp
+    (warm chroma - FRUIT_CHROMA_LAB) / FRUIT_CHROMA_SOFTNESS_LAB: one cv2.transform pass over
+    the frame instead of splitting it into planes (half the time of `fruit_probability`)."""
+    axis = math.radians(WARM_HUE_AXIS_DEG)
+    cos_t, sin_t = math.cos(axis), math.sin(axis)
+    offset = -(128.0 * (cos_t + sin_t) + FRUIT_CHROMA_LAB)
+    return np.array([[0.0, cos_t, sin_t, offset]], dtype=np.float32) / FRUIT_CHROMA_SOFTNESS_LAB
+
+
+_FRUIT_RAMP_OF_LAB_U8 = _fruit_ramp_of_lab_u8()
 
 
 def fruit_probability(image_bgr: np.ndarray) -> np.ndarray:
@@ -204,7 +211,8 @@ def fruit_probability(image_bgr: np.ndarray) -> np.ndarray:
     sunlit side and the saturated shaded side of the skin both saturate near 1, so the only
     strong edges left are the apple's outline against leaves, sky and bark.
     """
-    return fruit_probability_of_chroma(warm_chroma(image_bgr))
+    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
+    return logistic(cv2.transform(lab, _FRUIT_RAMP_OF_LAB_U8))
 
 
 def fruit_probability_of_chroma(warm_chroma_lab: np.ndarray) -> np.ndarray:
@@ -242,30 +250,46 @@ def radius_bands(
     return [(min_radius_px * ratio**i, min_radius_px * ratio ** (i + 1)) for i in range(n_bands)]
 
 
+_OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+
 CANNY_HIGH = 220.0
 """Canny high threshold (Sobel L1 magnitude) on the 8-bit membership map (255 = fruit): an
 outline blurred over about three pixels gives some 2.7 times its step, so this keeps outlines
 where membership falls by about 0.3, the smallest contrast an apple is accepted with."""
 
 
+def _band_scales(
+    membership: np.ndarray, bands: list[tuple[float, float]], hough_radius_px: float
+) -> Iterator[np.ndarray]:
+    """The membership map downscaled for each band so that its smallest radius becomes
+    hough_radius_px (each from the full-resolution map: resizing the previous band's copy
+    instead is 1.3 ms faster a frame, but lost 0.02 of F1 on the real photographs)."""
+    height, width = membership.shape
+    for r_lo_px, _ in bands:
+        scale = min(1.0, hough_radius_px / r_lo_px)
+        size = (max(1, round(width * scale)), max(1, round(height * scale)))
+        yield cv2.resize(membership, size, interpolation=cv2.INTER_AREA)
+
+
 def _hough_band(
-    membership: np.ndarray, band: int, r_lo_px: float, r_hi_px: float, config: DetectorConfig
+    small: np.ndarray,
+    full_size: tuple[int, int],
+    band: int,
+    r_lo_px: float,
+    r_hi_px: float,
+    config: DetectorConfig,
 ) -> list[_HoughCircle]:
-    """All passes of one radius band on a copy downscaled to the band's coarse scale.
+    """All passes of one radius band on the membership map downscaled to the band's coarse
+    scale (`small`; full_size is the frame's width and height, px).
 
     A 3 x 3 opening removes the thin colour fringes JPEG and lens aberration leave along
     high-contrast leaf and wire edges; apples at this scale are 2 hough_radius_px or more across.
     """
+    sx, sy = full_size[0] / small.shape[1], full_size[1] / small.shape[0]
+    opened = cv2.morphologyEx(small, cv2.MORPH_OPEN, _OPENING_KERNEL)
+    small = cv2.GaussianBlur((opened * 255.0).astype(np.uint8), (0, 0), 1.0)
     scale = min(1.0, config.hough_radius_px / r_lo_px)
-    height, width = membership.shape
-    size = (max(1, round(width * scale)), max(1, round(height * scale)))
-    small = cv2.resize(membership, size, interpolation=cv2.INTER_AREA)
-    small = cv2.morphologyEx(
-        small, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
-    )
-    small = cv2.GaussianBlur((small * 255.0).astype(np.uint8), (0, 0), 1.0)
     r_lo, r_hi = r_lo_px * scale, r_hi_px * scale
-    sx, sy = width / size[0], height / size[1]
     found: list[_HoughCircle] = []
     for pass_index, fraction in enumerate(config.boundary_fractions):
         circles = cv2.HoughCircles(
@@ -296,14 +320,14 @@ def _cluster_passes(circles: list[_HoughCircle]) -> list[_Cluster]:
     distance = np.hypot(xyr[:, None, 0] - xyr[None, :, 0], xyr[:, None, 1] - xyr[None, :, 1])
     same = (distance < 0.5 * small) & (large < 1.4 * small)
     clusters: list[_Cluster] = []
-    representatives: list[int] = []
+    cluster_of = np.full(len(ordered), -1)  # index into clusters of its representative, or -1
     for i, c in enumerate(ordered):
-        joined = next((k for k, rep in enumerate(representatives) if same[i, rep]), None)
-        if joined is None:
-            representatives.append(i)
+        joinable = cluster_of[:i][same[i, :i] & (cluster_of[:i] >= 0)]
+        if len(joinable) == 0:
+            cluster_of[i] = len(clusters)
             clusters.append(_Cluster(c.x_px, c.y_px, c.r_px, {(c.band, c.pass_index)}))
         else:
-            clusters[joined].passes.add((c.band, c.pass_index))
+            clusters[joinable.min()].passes.add((c.band, c.pass_index))
     return clusters
 
 
@@ -368,8 +392,11 @@ COARSE_SEARCH = _Search(0.1, (0.55, 1.6), 0.04, 1)
 """The grid covers the Hough centre error (about one coarse pixel, under 0.1 r); the radius
 range covers the width of a band and the Hough radius error."""
 
-FINE_SEARCH = _Search(0.025, (0.85, 1.15), 0.01, 2)
-"""Two climbs of 0.025 r, then parabolic interpolation: sub-pixel centres and radii."""
+FINE_SEARCH = _Search(0.025, (0.85, 1.15), 0.02, 2)
+"""Two climbs of 0.025 r, then parabolic interpolation: sub-pixel centres and radii. Radii are
+stepped by 0.02 r (0.5-1 px at the refinement level) and interpolated: steps of 0.01 r cost a
+third more of the detector's time and gave the same F1 on the real photographs (0.479 against
+0.481)."""
 
 
 @dataclass(frozen=True)
@@ -413,18 +440,17 @@ def _sample_rays(
     x, y, r = (circles[:, i, None, None].astype(np.float32) for i in range(3))
     n, t = len(circles) * n_rays, len(radii_rel)
     map_x, map_y = (x + r * unit_x).reshape(n, t), (y + r * unit_y).reshape(n, t)
-    samples = np.concatenate(
-        [
-            cv2.remap(
-                level_image,
-                map_x[start : start + REMAP_MAX_ROWS],
-                map_y[start : start + REMAP_MAX_ROWS],
-                cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_REPLICATE,
-            )
-            for start in range(0, n, REMAP_MAX_ROWS)
-        ]
-    )
+    chunks = [
+        cv2.remap(
+            level_image,
+            map_x[start : start + REMAP_MAX_ROWS],
+            map_y[start : start + REMAP_MAX_ROWS],
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        for start in range(0, n, REMAP_MAX_ROWS)
+    ]
+    samples = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
     return samples.reshape(len(circles), n_rays, t)
 
 
@@ -505,14 +531,23 @@ def _evidence(level_image: np.ndarray, circles: np.ndarray, min_edge_drop: float
     near_inner = _ring_mean(profiles, NEAR_INNER)
     crossing = near_inner - _ring_mean(profiles, NEAR_OUTER) >= min_edge_drop
     rim_contrast = np.where(crossing, near_inner - _ring_mean(profiles, OUTER_RING), np.nan)
-    contrast = np.zeros(len(circles))
-    seen = crossing.any(axis=1)
-    contrast[seen] = np.nanmedian(rim_contrast[seen], axis=1)
+    contrast = _median_of_finite(rim_contrast)
     return _Evidence(
         support=crossing.mean(axis=1),
         fill=_ring_mean(profiles, INNER_RING).mean(axis=1),
         contrast=contrast,
     )
+
+
+def _median_of_finite(values: np.ndarray) -> np.ndarray:
+    """Median of each row's finite values (0 for a row without any): np.nanmedian's result,
+    from one sort (NaNs sort last), without its per-row masked-array path (3 ms a frame)."""
+    ordered = np.sort(values, axis=1)
+    count = np.isfinite(values).sum(axis=1)
+    rows = np.arange(len(values))
+    low = ordered[rows, np.maximum(count - 1, 0) // 2]
+    high = ordered[rows, count // 2]
+    return np.where(count > 0, 0.5 * (low + high), 0.0)
 
 
 def _rim_support(level_image: np.ndarray, circles: np.ndarray, min_edge_drop: float) -> np.ndarray:
@@ -638,10 +673,12 @@ def _hough_clusters(
 ) -> list[_Cluster]:
     """The coarse-to-fine Hough passes of every radius band, merged."""
     bands = radius_bands(config.min_radius_px, max_radius_px, config.band_ratio)
+    full_size = (membership.shape[1], membership.shape[0])
+    scaled = _band_scales(membership, bands, config.hough_radius_px)
     circles = [
         circle
-        for band, (r_lo, r_hi) in enumerate(bands)
-        for circle in _hough_band(membership, band, r_lo, r_hi, config)
+        for band, ((r_lo, r_hi), small) in enumerate(zip(bands, scaled, strict=True))
+        for circle in _hough_band(small, full_size, band, r_lo, r_hi, config)
     ]
     return _cluster_passes(circles)
 
