@@ -12,6 +12,7 @@ from server.engine.camera import CameraIntrinsics
 from server.engine.detector import (
     Candidate,
     DetectorConfig,
+    _outline_support,
     detect_candidates,
     detection_stages,
     plain_hough_baseline,
@@ -301,3 +302,16 @@ def test_stages_show_where_a_mostly_hidden_apple_was_dropped() -> None:
     assert _has_circle_near(stages.refined_px[stages.accepted], *visible)
     assert_found(stages.candidates, *visible)
     assert all(not is_near_any(c, [hidden]) for c in stages.candidates)
+
+
+def test_outline_test_rejects_a_fruit_coloured_circle_without_a_radial_edge() -> None:
+    """The apple's own circle has a radial colour edge all round; a smaller circle inside the
+    fruit-coloured skin (as on the blush half of a bicolour apple) meets only shading, and a
+    circle laid over foliage meets edges pointing every way: both fall below the threshold."""
+    image = leafy_background(480, 640, seed=3)
+    draw_apple(image, 200.0, 240.0, 50.0, RED_BGR)
+    circles = np.array([[200.0, 240.0, 50.0], [200.0, 240.0, 25.0], [450.0, 240.0, 50.0]])
+    support = _outline_support(cv2.cvtColor(image, cv2.COLOR_BGR2LAB), circles, levels=4)
+    assert support[0] >= 0.9, support
+    assert support[1] < 0.1, support
+    assert support[2] < CONFIG.min_outline_support, support

@@ -20,8 +20,10 @@ so that no parameter has to be tuned per image. This module implements that sear
    then measured: the fraction of rays crossing an outline at its radius (boundary support),
    the fill, and the contrast across the visible arc only (a leaf over the middle of an
    occluded apple does not count against it, so the circle of the whole apple is kept).
-   Circles with too little support or contrast are dropped, the rest scored in [0, 1] and
-   de-duplicated (non-maximum suppression).
+   Circles with too little support or contrast are dropped. The survivors must also show a
+   colour edge that points along the ray on at least half of the rim (a cue beyond colour
+   membership: a circle laid over foliage or over the blush half of an apple meets edges in
+   every direction); the rest are scored in [0, 1] and de-duplicated (non-maximum suppression).
 
 Bad input: anything that is not a non-empty H x W x 3 uint8 array raises ValueError (a programming
 error in the caller). A well-formed image without usable content (all black, saturated, uniform,
@@ -95,6 +97,11 @@ class DetectorConfig:
     min_contrast: float = 0.3
     """Smallest median fall of membership from just inside the outline to the wide outer ring,
     over the rays that cross the outline."""
+    min_outline_support: float = 0.5
+    """Smallest fraction of rays that cross a radial colour edge at the outline (see
+    `_radial_edge_support`; tested on the circles that pass the membership tests): as for the
+    boundary support, the paper's tracker loses apples with more than half of the outline
+    hidden. 0 switches the test off."""
     max_candidates: int = 64
     """Upper bound on Hough circles kept per pass (bounds the run time on cluttered images)."""
 
@@ -211,8 +218,12 @@ def fruit_probability(image_bgr: np.ndarray) -> np.ndarray:
     sunlit side and the saturated shaded side of the skin both saturate near 1, so the only
     strong edges left are the apple's outline against leaves, sky and bark.
     """
-    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
-    return logistic(cv2.transform(lab, _FRUIT_RAMP_OF_LAB_U8))
+    return fruit_probability_of_lab_u8(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB))
+
+
+def fruit_probability_of_lab_u8(lab_u8: np.ndarray) -> np.ndarray:
+    """`fruit_probability` of an image in OpenCV's 8-bit Lab."""
+    return logistic(cv2.transform(lab_u8.astype(np.float32), _FRUIT_RAMP_OF_LAB_U8))
 
 
 def fruit_probability_of_chroma(warm_chroma_lab: np.ndarray) -> np.ndarray:
@@ -432,8 +443,9 @@ def _octave(r_px: np.ndarray, level_radius_px: float) -> np.ndarray:
 def _sample_rays(
     level_image: np.ndarray, circles: np.ndarray, radii_rel: np.ndarray, n_rays: int
 ) -> np.ndarray:
-    """Membership along n_rays rays from each circle's centre (circles C x 3: x, y, r in level
-    px) at the given multiples of its radius: an array C x n_rays x T."""
+    """Values of a (one- or multi-channel) level image along n_rays rays from each circle's
+    centre (circles C x 3: x, y, r in level px) at the given multiples of its radius: an array
+    C x n_rays x T (x channels)."""
     angles = np.linspace(0.0, 2.0 * np.pi, n_rays, endpoint=False)
     unit_x = (np.cos(angles)[:, None] * radii_rel[None, :]).astype(np.float32)
     unit_y = (np.sin(angles)[:, None] * radii_rel[None, :]).astype(np.float32)
@@ -451,7 +463,7 @@ def _sample_rays(
         for start in range(0, n, REMAP_MAX_ROWS)
     ]
     samples = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
-    return samples.reshape(len(circles), n_rays, t)
+    return samples.reshape(len(circles), n_rays, t, *level_image.shape[2:])
 
 
 def _parabolic_offset(left: np.ndarray, mid: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -550,6 +562,79 @@ def _median_of_finite(values: np.ndarray) -> np.ndarray:
     return np.where(count > 0, 0.5 * (low + high), 0.0)
 
 
+OUTLINE_RADII = np.linspace(0.9, 1.1, 5)
+"""Ray samples (multiples of r) searched for the outline's colour edge: the refined circle is
+within a few percent of the outline, the rest is the outline's own blur."""
+
+
+_LAB_UNITS_OF_LAB_U8 = np.array([100.0 / 255.0, 1.0, 1.0], dtype=np.float32)
+"""Per-channel scale from OpenCV's 8-bit Lab to L*, a* and b* units (the offsets of a* and b*
+do not change gradients)."""
+
+OUTLINE_MARGIN_PX = 4.0
+"""Margin (px of the sampled level) around a circle's outer samples in the window whose
+gradients are computed: the reach of the blur and the 3 x 3 Sobel kernel."""
+
+
+def _lab_gradients_around(
+    lab_u8: np.ndarray, circle: np.ndarray, level: int
+) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+    """Sobel gradients (Lab units per px of the level, h x w x 3) of a window around one circle
+    (x, y, r full-resolution px), downscaled to the pyramid level where its evidence was taken
+    and smoothed like that level, and the circle in the window's level px. Only the candidates'
+    windows are differentiated: they cover a small part of the frame."""
+    scale = 2.0**level
+    height, width = lab_u8.shape[:2]
+    reach = OUTLINE_RADII[-1] * circle[2] + OUTLINE_MARGIN_PX * scale
+    x0, y0 = (max(0, math.floor(v - reach)) for v in circle[:2])
+    x1, y1 = (
+        min(width, math.ceil(circle[0] + reach) + 1),
+        min(height, math.ceil(circle[1] + reach) + 1),
+    )
+    window = lab_u8[y0:y1, x0:x1].astype(np.float32) * _LAB_UNITS_OF_LAB_U8
+    if level > 0:
+        size = (max(1, round((x1 - x0) / scale)), max(1, round((y1 - y0) / scale)))
+        window = cv2.resize(window, size, interpolation=cv2.INTER_AREA)
+    window = cv2.GaussianBlur(window, (0, 0), 1.0)
+    gradients = tuple(
+        cv2.Sobel(window, cv2.CV_32F, dx, 1 - dx, ksize=3, scale=0.125) for dx in (1, 0)
+    )
+    local = np.array([[(circle[0] - x0) / scale, (circle[1] - y0) / scale, circle[2] / scale]])
+    return gradients, local
+
+
+RADIAL_COHERENCE = 0.75
+"""Smallest fraction of a colour gradient's energy along the ray for the edge to count as
+radial: the gradient within 30 deg of the ray (cos^2 30 deg = 0.75), the tolerance of an
+outline that is a circle only to within the apple's ellipticity."""
+
+MIN_OUTLINE_STEP = 2.0
+"""Smallest colour gradient (Lab units per px of the sampled level) of an outline: a Delta E 5
+step (about two just-noticeable differences) blurred over the level's 2.5 px."""
+
+
+def _radial_edge_support(
+    level_gradients: tuple[np.ndarray, np.ndarray], circles: np.ndarray
+) -> np.ndarray:
+    """Per circle (C x 3, level px; the level's Lab gradients, H x W x 3 each), the
+    fraction of EVIDENCE_RAYS rays whose strongest colour edge near r is at least
+    MIN_OUTLINE_STEP and points along the ray (RADIAL_COHERENCE). An apple's outline is a step
+    across the ray on its whole visible arc, whatever the colours on either side; a circle laid
+    over foliage meets as many edges, but pointing every way."""
+    grad_x, grad_y = level_gradients
+    angles = np.linspace(0.0, 2.0 * np.pi, EVIDENCE_RAYS, endpoint=False)
+    cos, sin = np.cos(angles)[None, :, None, None], np.sin(angles)[None, :, None, None]
+    gx = _sample_rays(grad_x, circles, OUTLINE_RADII, EVIDENCE_RAYS)
+    gy = _sample_rays(grad_y, circles, OUTLINE_RADII, EVIDENCE_RAYS)
+    radial = ((gx * cos + gy * sin) ** 2).sum(axis=-1)
+    tangential = ((gy * cos - gx * sin) ** 2).sum(axis=-1)
+    best = radial.argmax(axis=-1)[..., None]
+    radial = np.take_along_axis(radial, best, axis=-1)[..., 0]
+    tangential = np.take_along_axis(tangential, best, axis=-1)[..., 0]
+    coherent = radial >= RADIAL_COHERENCE * np.maximum(radial + tangential, 1e-6)
+    return (coherent & (radial >= MIN_OUTLINE_STEP**2)).mean(axis=1)
+
+
 def _rim_support(level_image: np.ndarray, circles: np.ndarray, min_edge_drop: float) -> np.ndarray:
     """Fraction of rays of unrefined circles (C x 3, level px) whose wide rim rings differ by
     half the outline fall (see PREFILTER_MIN_SUPPORT)."""
@@ -576,6 +661,17 @@ def _prefilter(pyramid: list[np.ndarray], circles: np.ndarray, min_edge_drop: fl
         support = _rim_support(pyramid[level], circles[index] / scale, min_edge_drop)
         keep[index] = support >= PREFILTER_MIN_SUPPORT
     return keep
+
+
+def _outline_support(lab_u8: np.ndarray, circles: np.ndarray, levels: int) -> np.ndarray:
+    """`_radial_edge_support` of refined circles (full-resolution px), each measured on the
+    pyramid level (of `levels`) where its evidence was taken (REFINE_RADIUS_PX)."""
+    support = np.zeros(len(circles))
+    for index, level, _ in _by_octave(circles, levels, REFINE_RADIUS_PX):
+        for i in index:
+            gradients, local = _lab_gradients_around(lab_u8, circles[i], level)
+            support[i] = _radial_edge_support(gradients, local)[0]
+    return support
 
 
 def _refine(
@@ -725,7 +821,8 @@ def detection_stages(image_bgr: np.ndarray, config: DetectorConfig) -> Detection
     max_radius = min(config.max_radius_px, max(height, width) / 2.0)
     if max_radius < config.min_radius_px:
         return _stages_up_to(_NO_CIRCLES)
-    membership = fruit_probability(image_bgr)
+    lab_u8 = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB)
+    membership = fruit_probability_of_lab_u8(lab_u8)
     clusters = _hough_clusters(membership, config, max_radius)
     if not clusters:
         return _stages_up_to(_NO_CIRCLES)
@@ -740,6 +837,9 @@ def detection_stages(image_bgr: np.ndarray, config: DetectorConfig) -> Detection
     pass_evidence = np.minimum(1.0, passes[worth] / len(config.boundary_fractions))
     scores = _scores(evidence, pass_evidence)
     accepted = _accepted(refined, evidence, config, max_radius)
+    if config.min_outline_support > 0 and accepted.any():
+        outline = _outline_support(lab_u8, refined[accepted], len(pyramid))
+        accepted[accepted] = outline >= config.min_outline_support
     candidates = [
         Candidate(float(x), float(y), float(r), float(score))
         for (x, y, r), score in zip(refined[accepted], scores[accepted], strict=True)
