@@ -613,19 +613,26 @@ MIN_OUTLINE_STEP = 2.0
 step (about two just-noticeable differences) blurred over the level's 2.5 px."""
 
 
-def _radial_edge_support(
+def _gradient_samples(
     level_gradients: tuple[np.ndarray, np.ndarray], circles: np.ndarray
 ) -> np.ndarray:
-    """Per circle (C x 3, level px; the level's Lab gradients, H x W x 3 each), the
-    fraction of EVIDENCE_RAYS rays whose strongest colour edge near r is at least
-    MIN_OUTLINE_STEP and points along the ray (RADIAL_COHERENCE). An apple's outline is a step
-    across the ray on its whole visible arc, whatever the colours on either side; a circle laid
-    over foliage meets as many edges, but pointing every way."""
-    grad_x, grad_y = level_gradients
+    """The level's Lab gradients (x and y, H x W x 3 each) at OUTLINE_RADII on EVIDENCE_RAYS
+    rays of each circle (C x 3, level px): C x rays x radii x 3 (Lab) x 2 (x, y)."""
+    return np.stack(
+        [_sample_rays(grad, circles, OUTLINE_RADII, EVIDENCE_RAYS) for grad in level_gradients],
+        axis=-1,
+    )
+
+
+def _radial_edge_support(gradient_samples: np.ndarray) -> np.ndarray:
+    """Per circle (its `_gradient_samples`), the fraction of EVIDENCE_RAYS rays whose strongest
+    colour edge near r is at least MIN_OUTLINE_STEP and points along the ray
+    (RADIAL_COHERENCE). An apple's outline is a step across the ray on its whole visible arc,
+    whatever the colours on either side; a circle laid over foliage meets as many edges, but
+    pointing every way."""
+    gx, gy = gradient_samples[..., 0], gradient_samples[..., 1]
     angles = np.linspace(0.0, 2.0 * np.pi, EVIDENCE_RAYS, endpoint=False)
     cos, sin = np.cos(angles)[None, :, None, None], np.sin(angles)[None, :, None, None]
-    gx = _sample_rays(grad_x, circles, OUTLINE_RADII, EVIDENCE_RAYS)
-    gy = _sample_rays(grad_y, circles, OUTLINE_RADII, EVIDENCE_RAYS)
     radial = ((gx * cos + gy * sin) ** 2).sum(axis=-1)
     tangential = ((gy * cos - gx * sin) ** 2).sum(axis=-1)
     best = radial.argmax(axis=-1)[..., None]
@@ -666,12 +673,12 @@ def _prefilter(pyramid: list[np.ndarray], circles: np.ndarray, min_edge_drop: fl
 def _outline_support(lab_u8: np.ndarray, circles: np.ndarray, levels: int) -> np.ndarray:
     """`_radial_edge_support` of refined circles (full-resolution px), each measured on the
     pyramid level (of `levels`) where its evidence was taken (REFINE_RADIUS_PX)."""
-    support = np.zeros(len(circles))
+    samples = np.empty((len(circles), EVIDENCE_RAYS, len(OUTLINE_RADII), 3, 2), np.float32)
     for index, level, _ in _by_octave(circles, levels, REFINE_RADIUS_PX):
         for i in index:
             gradients, local = _lab_gradients_around(lab_u8, circles[i], level)
-            support[i] = _radial_edge_support(gradients, local)[0]
-    return support
+            samples[i] = _gradient_samples(gradients, local)[0]
+    return _radial_edge_support(samples)
 
 
 def _refine(
