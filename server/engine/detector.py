@@ -32,6 +32,7 @@ or smaller than the smallest apple) is a legitimate frame without apples and giv
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -74,8 +75,8 @@ class DetectorConfig:
     arbitrary photograph, from the image size (`for_image`). Speed knobs: `hough_radius_px`
     (the downscale of the coarse passes) and the finest of `boundary_fractions` (the loosest
     pass finds most circles and costs most, in the Hough transform and in the refinement). The
-    defaults take about 23 ms per 640 x 480 frame on one core (benchmarks/detector_real.py);
-    hough_radius_px=10 with boundary_fractions=(0.6, 0.45, 0.3) is about 20 % faster.
+    defaults take about 24 ms per 640 x 480 outdoor frame on one core
+    (benchmarks/detector_real.py prints the figure).
     """
 
     min_radius_px: float
@@ -84,7 +85,11 @@ class DetectorConfig:
     """Largest max/min radius ratio searched by one Hough band."""
     hough_radius_px: float = 12.0
     """Each band is downscaled so that its smallest radius becomes this (px): the speed knob of
-    the coarse passes (smaller is faster and coarser; the refinement restores full precision)."""
+    the coarse passes (smaller is faster and coarser; the refinement restores full precision).
+    10 px costs 14 % less of the detector's time and the real photographs cannot tell the two
+    apart (fuji_sfm F1 0.540 against 0.525, inside the 90 % bootstrap interval 0.46-0.60 of
+    `benchmarks/detector_split.py`), but its coarser circles miss the prefilter on an apple
+    with a leaf over 30-50 % of its outline (tests/test_detector.py)."""
     boundary_fractions: tuple[float, ...] = (0.6, 0.4, 0.25)
     """Accumulator thresholds of the passes, coarse to fine, as a fraction of the votes a
     complete, ideal circle at the band's smallest radius collects (about pi r)."""
@@ -440,15 +445,26 @@ def _octave(r_px: np.ndarray, level_radius_px: float) -> np.ndarray:
     return np.floor(np.log2(np.maximum(r_px, 1.0) / level_radius_px)).astype(int)
 
 
+@functools.lru_cache(maxsize=64)
+def _ray_offsets(n_rays: int, radii_rel: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """x and y offsets (n_rays x T, float32, multiples of the radius) of the samples along
+    n_rays evenly spaced rays at the given multiples of the radius: the same few ray patterns
+    serve every circle of every frame, so they are computed once."""
+    angles = np.linspace(0.0, 2.0 * np.pi, n_rays, endpoint=False)
+    radii = np.asarray(radii_rel)
+    unit_x = (np.cos(angles)[:, None] * radii[None, :]).astype(np.float32)
+    unit_y = (np.sin(angles)[:, None] * radii[None, :]).astype(np.float32)
+    unit_x.flags.writeable = unit_y.flags.writeable = False
+    return unit_x, unit_y
+
+
 def _sample_rays(
     level_image: np.ndarray, circles: np.ndarray, radii_rel: np.ndarray, n_rays: int
 ) -> np.ndarray:
     """Values of a (one- or multi-channel) level image along n_rays rays from each circle's
     centre (circles C x 3: x, y, r in level px) at the given multiples of its radius: an array
     C x n_rays x T (x channels)."""
-    angles = np.linspace(0.0, 2.0 * np.pi, n_rays, endpoint=False)
-    unit_x = (np.cos(angles)[:, None] * radii_rel[None, :]).astype(np.float32)
-    unit_y = (np.sin(angles)[:, None] * radii_rel[None, :]).astype(np.float32)
+    unit_x, unit_y = _ray_offsets(n_rays, tuple(radii_rel.tolist()))
     x, y, r = (circles[:, i, None, None].astype(np.float32) for i in range(3))
     n, t = len(circles) * n_rays, len(radii_rel)
     map_x, map_y = (x + r * unit_x).reshape(n, t), (y + r * unit_y).reshape(n, t)
@@ -591,10 +607,11 @@ def _lab_gradients_around(
         min(width, math.ceil(circle[0] + reach) + 1),
         min(height, math.ceil(circle[1] + reach) + 1),
     )
-    window = lab_u8[y0:y1, x0:x1].astype(np.float32) * _LAB_UNITS_OF_LAB_U8
+    window = lab_u8[y0:y1, x0:x1]
     if level > 0:
         size = (max(1, round((x1 - x0) / scale)), max(1, round((y1 - y0) / scale)))
         window = cv2.resize(window, size, interpolation=cv2.INTER_AREA)
+    window = window.astype(np.float32) * _LAB_UNITS_OF_LAB_U8
     window = cv2.GaussianBlur(window, (0, 0), 1.0)
     gradients = tuple(
         cv2.Sobel(window, cv2.CV_32F, dx, 1 - dx, ksize=3, scale=0.125) for dx in (1, 0)
