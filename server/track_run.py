@@ -160,17 +160,25 @@ def run_tracking(
     for index, frame in enumerate(_frames(world, kinematics, script, progress)):
         if index == 0:
             detect_candidates(frame.image_bgr, tracker.detector_config)
+        acquiring = tracker.state in ACQUIRING_STATES
         started = time.perf_counter()
         result = tracker.process(frame.image_bgr, frame.stamp_s)
         elapsed_ms = (time.perf_counter() - started) * 1e3
         _record(series, frame, result, elapsed_ms, world.target_id)
+        series["cycle"].append("acquisition" if acquiring else "tracking")
         series["reference_ms"].append(_timed_ms(reference, frame.image_bgr))
     return TrackingRun(_summarise(series, world), series)
 
 
+ACQUIRING_STATES = (TrackerState.SEARCHING, TrackerState.SELECTING)
+"""States in which a cycle searches the whole image (the detector and the decision matrix): a
+cycle is timed as an acquisition cycle when it starts in one of them, including the cycle
+whose selection hands over to the first ROI fit."""
+
 _SERIES_KEYS = (
     "t_s",
     "state",
+    "cycle",
     "ms",
     "identity",
     "centre_err_px",
@@ -234,10 +242,13 @@ def _summarise(series: dict[str, list], world: SimWorld) -> dict:
         (i for i, s in enumerate(states) if s == TrackerState.TRACKING.value), None
     )
     on_target = [i for i, identity in enumerate(series["identity"]) if identity == world.target_id]
-    tracking_ms = [ms for ms, s in zip(series["ms"], states, strict=True) if s == "TRACKING"]
-    acquiring_ms = [
-        ms for ms, s in zip(series["ms"], states, strict=True) if s in ("SEARCHING", "SELECTING")
-    ]
+    cycles = zip(series["ms"], series["cycle"], states, strict=True)
+    tracking_ms, acquiring_ms = [], []
+    for ms, cycle, state in cycles:
+        if cycle == "acquisition":
+            acquiring_ms.append(ms)
+        elif state == TrackerState.TRACKING.value:
+            tracking_ms.append(ms)
     wrong = sum(1 for identity in series["identity"] if identity not in (None, world.target_id))
     return {
         "scenario": world.scenario.name,
