@@ -75,8 +75,8 @@ class DetectorConfig:
     arbitrary photograph, from the image size (`for_image`). Speed knobs: `hough_radius_px`
     (the downscale of the coarse passes) and the finest of `boundary_fractions` (the loosest
     pass finds most circles and costs most, in the Hough transform and in the refinement). The
-    defaults take about 24 ms per 640 x 480 outdoor frame on one core
-    (benchmarks/detector_real.py prints the figure).
+    defaults take about 27 ms per 640 x 480 frame on one core (benchmarks/detector_real.py
+    prints the figure; this VM's timings drift by tens of percent).
     """
 
     min_radius_px: float
@@ -274,37 +274,21 @@ outline blurred over about three pixels gives some 2.7 times its step, so this k
 where membership falls by about 0.3, the smallest contrast an apple is accepted with."""
 
 
-def _band_scales(
-    membership: np.ndarray, bands: list[tuple[float, float]], hough_radius_px: float
-) -> Iterator[np.ndarray]:
-    """The membership map downscaled for each band so that its smallest radius becomes
-    hough_radius_px (each from the full-resolution map: resizing the previous band's copy
-    instead is 1.3 ms faster a frame, but lost 0.02 of F1 on the real photographs)."""
-    height, width = membership.shape
-    for r_lo_px, _ in bands:
-        scale = min(1.0, hough_radius_px / r_lo_px)
-        size = (max(1, round(width * scale)), max(1, round(height * scale)))
-        yield cv2.resize(membership, size, interpolation=cv2.INTER_AREA)
-
-
 def _hough_band(
-    small: np.ndarray,
-    full_size: tuple[int, int],
-    band: int,
-    r_lo_px: float,
-    r_hi_px: float,
-    config: DetectorConfig,
+    membership: np.ndarray, band: int, r_lo_px: float, r_hi_px: float, config: DetectorConfig
 ) -> list[_HoughCircle]:
-    """All passes of one radius band on the membership map downscaled to the band's coarse
-    scale (`small`; full_size is the frame's width and height, px).
+    """All passes of one radius band on a copy downscaled to the band's coarse scale.
 
     A 3 x 3 opening removes the thin colour fringes JPEG and lens aberration leave along
     high-contrast leaf and wire edges; apples at this scale are 2 hough_radius_px or more across.
     """
-    sx, sy = full_size[0] / small.shape[1], full_size[1] / small.shape[0]
-    opened = cv2.morphologyEx(small, cv2.MORPH_OPEN, _OPENING_KERNEL)
-    small = cv2.GaussianBlur((opened * 255.0).astype(np.uint8), (0, 0), 1.0)
     scale = min(1.0, config.hough_radius_px / r_lo_px)
+    height, width = membership.shape
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    small = cv2.resize(membership, size, interpolation=cv2.INTER_AREA)
+    small = cv2.morphologyEx(small, cv2.MORPH_OPEN, _OPENING_KERNEL)
+    small = cv2.GaussianBlur((small * 255.0).astype(np.uint8), (0, 0), 1.0)
+    sx, sy = width / size[0], height / size[1]
     r_lo, r_hi = r_lo_px * scale, r_hi_px * scale
     found: list[_HoughCircle] = []
     for pass_index, fraction in enumerate(config.boundary_fractions):
@@ -793,12 +777,10 @@ def _hough_clusters(
 ) -> list[_Cluster]:
     """The coarse-to-fine Hough passes of every radius band, merged."""
     bands = radius_bands(config.min_radius_px, max_radius_px, config.band_ratio)
-    full_size = (membership.shape[1], membership.shape[0])
-    scaled = _band_scales(membership, bands, config.hough_radius_px)
     circles = [
         circle
-        for band, ((r_lo, r_hi), small) in enumerate(zip(bands, scaled, strict=True))
-        for circle in _hough_band(small, full_size, band, r_lo, r_hi, config)
+        for band, (r_lo, r_hi) in enumerate(bands)
+        for circle in _hough_band(membership, band, r_lo, r_hi, config)
     ]
     return _cluster_passes(circles)
 
