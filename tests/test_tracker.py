@@ -9,10 +9,13 @@ import pytest
 from server.engine.camera import CameraIntrinsics
 from server.engine.detector import Candidate, DetectorConfig
 from server.engine.ellipse_fit import (
+    EllipseFit,
     RansacConfig,
     conic_from_points,
     ellipse_to_conic,
     ransac_ellipse,
+    refine_to_colour_edges,
+    refine_to_edges,
 )
 from server.engine.features import Ellipse
 from server.engine.tracker import AppleTracker, TrackerConfig, TrackerState
@@ -216,7 +219,9 @@ def bark_background(seed: int) -> np.ndarray:
 def test_an_apple_in_front_of_warm_bark_keeps_its_own_outline() -> None:
     """A yellow apple in front of a trunk (warm-grey bark with grain): once the apple's skin is
     learned the bark no longer merges with it and the fit stays on the drawn disc (the oracle),
-    several times closer than without the skin model (fraction 0)."""
+    several times closer than without the skin model (fraction 0). The colour-edge stage is
+    off: it also pulls a merged outline back (its own tests are below), and this test is about
+    the skin model."""
     yellow_bgr = (40, 200, 225)
     x, y, r = 322.4, 236.8, 70.0
 
@@ -227,7 +232,7 @@ def test_an_apple_in_front_of_warm_bark_keeps_its_own_outline() -> None:
         return image
 
     def centre_errors(fraction: float) -> list[float]:
-        tracker = make_tracker(skin_saturation_fraction=fraction)
+        tracker = make_tracker(skin_saturation_fraction=fraction, colour_edges=False)
         tracker.restart(x, y, r)
         errors = []
         for k in range(10):
@@ -240,3 +245,60 @@ def test_an_apple_in_front_of_warm_bark_keeps_its_own_outline() -> None:
     with_skin, without_skin = centre_errors(0.35), centre_errors(0.0)
     assert len(with_skin) >= 8 and max(with_skin[-5:]) < 0.05
     assert np.median(without_skin) > 3.0 * np.median(with_skin)
+
+
+def _disc_image(
+    centre: tuple[float, float], radius: float, inside: tuple, outside: tuple, size: int = 200
+) -> np.ndarray:
+    """A float32 image (size x size x channels) of an anti-aliased disc: drawn 8x larger and
+    area-averaged down, so that its outline is where the geometry says to well under 0.1 px."""
+    scale = 8
+    big = np.empty((size * scale, size * scale, len(outside)), np.float32)
+    big[:] = outside
+    cx, cy = ((c + 0.5) * scale - 0.5 for c in centre)
+    cv2.circle(
+        big, (round(cx * 16), round(cy * 16)), round(radius * scale * 16), inside, -1, cv2.LINE_8, 4
+    )
+    small = cv2.resize(big, (size, size), interpolation=cv2.INTER_AREA)
+    return small.reshape(size, size, len(outside))
+
+
+def _fit_on_circle(centre: tuple[float, float], radius: float) -> EllipseFit:
+    angles = np.linspace(0.0, 2.0 * np.pi, 360, endpoint=False)
+    points = np.column_stack(
+        [centre[0] + radius * np.cos(angles), centre[1] + radius * np.sin(angles)]
+    )
+    return EllipseFit(Ellipse(*centre, radius, radius, 0.0), points, 1.0)
+
+
+def test_colour_edges_move_the_outline_onto_the_colour_step() -> None:
+    """A pale apple's membership falls 2 px inside its outline (the warm chroma fades before
+    the skin ends); the colour refinement puts the fit on the drawn disc (the oracle)."""
+    centre, radius = (100.3, 99.6), 50.0
+    lab = cv2.GaussianBlur(_disc_image(centre, radius, (70, 2, 30), (45, -25, 30)), (5, 5), 1.0)
+    membership = _disc_image(centre, radius - 2.0, (1.0,), (0.0,))[..., 0]
+    membership = cv2.GaussianBlur(membership, (0, 0), 1.5)
+    start = refine_to_edges(_fit_on_circle(centre, radius - 2.0), membership, (0, 0))
+    assert start.ellipse.semi_major == pytest.approx(radius - 2.0, abs=0.3)
+    units = np.ones(3, np.float32)
+    fit = refine_to_colour_edges(start, lab, (0, 0), units, membership, (0, 0))
+    e = fit.ellipse
+    assert np.hypot(e.xc - centre[0], e.yc - centre[1]) < 0.1
+    assert e.semi_major == pytest.approx(radius, abs=0.15)
+    assert e.semi_minor == pytest.approx(radius, abs=0.15)
+
+
+def test_colour_edges_skip_a_shadow_edge_on_the_skin() -> None:
+    """A cast shadow's edge 3 px inside the outline is a stronger colour step than the outline
+    itself, but the membership falls far less across it (fruit on both sides): the outline
+    found is the drawn disc's, not the shadow's."""
+    centre, radius = (99.7, 100.2), 50.0
+    sunlit = _disc_image(centre, radius, (80, 20, 40), (50, -20, 25))
+    shadowed = _disc_image(centre, radius - 3.0, (30, 12, 20), (0, 0, 0))
+    ring = _disc_image(centre, radius - 3.0, (0.0,), (1.0,))
+    lab = cv2.GaussianBlur(sunlit * ring + shadowed, (5, 5), 1.0)
+    membership = cv2.GaussianBlur(_disc_image(centre, radius, (1.0,), (0.0,))[..., 0], (0, 0), 1.5)
+    start = _fit_on_circle(centre, radius - 1.5)
+    fit = refine_to_colour_edges(start, lab, (0, 0), np.ones(3, np.float32), membership, (0, 0))
+    assert fit.ellipse.semi_major == pytest.approx(radius, abs=0.15)
+    assert fit.ellipse.semi_minor == pytest.approx(radius, abs=0.15)

@@ -181,7 +181,12 @@ def projected_radius_range_px(
 
 def lab_planes(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """CIE L* (0-100), a* and b* of a BGR image (float32)."""
-    lab = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32)
+    return lab_planes_of(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32))
+
+
+def lab_planes_of(lab: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CIE L* (0-100), a* and b* (float32) of an image in OpenCV's 8-bit Lab encoding, given
+    as a float32 array."""
     return lab[..., 0] * np.float32(100.0 / 255.0), lab[..., 1] - 128.0, lab[..., 2] - 128.0
 
 
@@ -567,7 +572,7 @@ OUTLINE_RADII = np.linspace(0.9, 1.1, 5)
 within a few percent of the outline, the rest is the outline's own blur."""
 
 
-_LAB_UNITS_OF_LAB_U8 = np.array([100.0 / 255.0, 1.0, 1.0], dtype=np.float32)
+LAB_UNITS_OF_LAB_U8 = np.array([100.0 / 255.0, 1.0, 1.0], dtype=np.float32)
 """Per-channel scale from OpenCV's 8-bit Lab to L*, a* and b* units (the offsets of a* and b*
 do not change gradients)."""
 
@@ -595,7 +600,7 @@ def _lab_gradients_around(
     if level > 0:
         size = (max(1, round((x1 - x0) / scale)), max(1, round((y1 - y0) / scale)))
         window = cv2.resize(window, size, interpolation=cv2.INTER_AREA)
-    window = window.astype(np.float32) * _LAB_UNITS_OF_LAB_U8
+    window = window.astype(np.float32) * LAB_UNITS_OF_LAB_U8
     window = cv2.GaussianBlur(window, (0, 0), 1.0)
     gradients = tuple(
         cv2.Sobel(window, cv2.CV_32F, dx, 1 - dx, ksize=3, scale=0.125) for dx in (1, 0)

@@ -18,6 +18,13 @@ from server.engine.features import Ellipse, axis_angle_rad
 
 MIN_POINTS = 6
 
+MIN_OUTLINE_FALL = 0.1
+"""Smallest fall of fruit membership across a colour edge for it to be taken as the outline
+(`refine_to_colour_edges`): a tenth of the way from background to fruit."""
+OUTLINE_FALL_SPAN_PX = 1.5
+"""How far (px) on either side of a colour edge the membership fall is measured: beyond the
+blur of both maps."""
+
 
 @dataclass(frozen=True)
 class RansacConfig:
@@ -285,6 +292,71 @@ def outward_normals(ellipse: Ellipse, points: np.ndarray) -> np.ndarray:
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
 
+def _normal_samples(
+    fit: EllipseFit, offsets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The inliers' outward normals (N, 2) and the image points (x and y, N x T float32 px) at
+    the given offsets (T,) along them."""
+    normals = outward_normals(fit.ellipse, fit.inliers)
+    samples_x, samples_y = (
+        (fit.inliers[:, i, None] + offsets[None, :] * normals[:, i, None]).astype(np.float32)
+        for i in range(2)
+    )
+    return normals, samples_x, samples_y
+
+
+def _sampled(
+    image: np.ndarray, x_px: np.ndarray, y_px: np.ndarray, origin_px: tuple[int, int]
+) -> np.ndarray:
+    """``image`` (covering the frame from origin_px) at image points (float32 arrays, px),
+    bilinear."""
+    map_x = x_px - np.float32(origin_px[0])
+    map_y = y_px - np.float32(origin_px[1])
+    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _strongest_change(
+    changes: np.ndarray, offsets: np.ndarray, step_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of ``changes`` (N, T - 1: the change between consecutive samples at offsets,
+    px), where along the normal the change peaks (px, parabolic sub-sample interpolation) and
+    its peak value."""
+    return _peak_at(changes, np.argmax(changes, axis=1), offsets, step_px)
+
+
+def _peak_at(
+    changes: np.ndarray, best: np.ndarray, offsets: np.ndarray, step_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """`_strongest_change` at given sample indices ``best`` (N,) of the rows of ``changes``."""
+    rows = np.arange(len(changes))
+    left = changes[rows, np.clip(best - 1, 0, changes.shape[1] - 1)]
+    right = changes[rows, np.clip(best + 1, 0, changes.shape[1] - 1)]
+    peak = changes[rows, best]
+    curvature = left - 2.0 * peak + right
+    shift = np.where(
+        curvature < 0, 0.5 * (left - right) / np.where(curvature < 0, curvature, -1), 0
+    )
+    return offsets[best] + step_px / 2.0 + np.clip(shift, -0.5, 0.5) * step_px, peak
+
+
+def _climb(values: np.ndarray, start: np.ndarray, steps: int) -> np.ndarray:
+    """From the indices ``start`` (N,) into the rows of ``values``, up to ``steps`` moves to
+    the larger neighbour while it is larger: the nearest local maximum uphill."""
+    rows = np.arange(len(values))
+    index = start.copy()
+    last = values.shape[1] - 1
+    for _ in range(steps):
+        left = np.maximum(index - 1, 0)
+        right = np.minimum(index + 1, last)
+        here = values[rows, index]
+        index = np.where(
+            values[rows, right] > np.maximum(here, values[rows, left]),
+            right,
+            np.where(values[rows, left] > here, left, index),
+        )
+    return index
+
+
 def refine_to_edges(
     fit: EllipseFit,
     membership: np.ndarray,
@@ -299,26 +371,63 @@ def refine_to_edges(
     an apple (weaker colour) lies inside the true outline; the steepest fall does not depend on
     the level. ``membership`` covers the image from ``origin_px`` (x0, y0); positions are px.
     """
-    points = fit.inliers
-    normals = outward_normals(fit.ellipse, points)
     offsets = np.arange(-search_px, search_px + step_px / 2, step_px)
-    samples = points[:, None, :] + offsets[None, :, None] * normals[:, None, :]
-    map_x = (samples[..., 0] - origin_px[0]).astype(np.float32)
-    map_y = (samples[..., 1] - origin_px[1]).astype(np.float32)
-    values = cv2.remap(membership, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    drops = values[:, :-1] - values[:, 1:]
-    best = np.argmax(drops, axis=1)
-    rows = np.arange(len(points))
-    left = drops[rows, np.clip(best - 1, 0, drops.shape[1] - 1)]
-    right = drops[rows, np.clip(best + 1, 0, drops.shape[1] - 1)]
-    peak = drops[rows, best]
-    curvature = left - 2.0 * peak + right
-    shift = np.where(
-        curvature < 0, 0.5 * (left - right) / np.where(curvature < 0, curvature, -1), 0
-    )
-    along = offsets[best] + step_px / 2.0 + np.clip(shift, -0.5, 0.5) * step_px
+    normals, samples_x, samples_y = _normal_samples(fit, offsets)
+    values = _sampled(membership, samples_x, samples_y, origin_px)
+    along, peak = _strongest_change(values[:, :-1] - values[:, 1:], offsets, step_px)
     keep = peak > min_drop
-    edges = points[keep] + along[keep, None] * normals[keep]
+    edges = fit.inliers[keep] + along[keep, None] * normals[keep]
+    refined = least_squares_ellipse(edges)
+    if refined is None:
+        return fit
+    return EllipseFit(refined, edges, fit.inlier_ratio)
+
+
+def refine_to_colour_edges(
+    fit: EllipseFit,
+    colour: np.ndarray,
+    colour_origin_px: tuple[int, int],
+    channel_units: np.ndarray,
+    membership: np.ndarray,
+    membership_origin_px: tuple[int, int],
+    search_px: float = 3.0,
+    step_px: float = 0.5,
+    min_step: float = 2.0,
+    min_fall: float = MIN_OUTLINE_FALL,
+) -> EllipseFit:
+    """Move each inlier to the strongest colour change along its outward normal that is also a
+    fall of fruit membership, and refit.
+
+    ``colour`` (H x W x 3, float32, smoothed; it covers the image from colour_origin_px) is a
+    Lab image whose channels, times ``channel_units``, are L*, a* and b* up to offsets, so that
+    the change between samples is their CIE76 colour difference per px. The membership's
+    steepest fall (`refine_to_edges`) weighs only the warm chroma, which changes gradually
+    across the pale side of an apple and so puts the outline a little inside the skin; the
+    colour difference peaks on the outline itself, whatever the two colours. Each colour
+    change is weighed by the fall of ``membership`` (covering the image from
+    membership_origin_px) across it, from OUTLINE_FALL_SPAN_PX inside to as far outside: the
+    outline parts fruit from what is not fruit, while the edge of a cast shadow or of a sunlit
+    crescent on the skin parts fruit from fruit. The best-weighed change picks the edge; the
+    point moves to that edge's own colour peak (the weight would pull it towards the
+    membership's fall) if the peak is at least ``min_step`` (Lab units per px) with a fall of at
+    least ``min_fall`` there; otherwise it stays where it is.
+    """
+    span = max(1, round(OUTLINE_FALL_SPAN_PX / step_px))
+    offsets = np.arange(-search_px, search_px + step_px / 2, step_px)
+    reach = np.arange(-span, len(offsets) + span) * step_px + offsets[0]
+    normals, samples_x, samples_y = _normal_samples(fit, reach)
+    fruit = _sampled(membership, samples_x, samples_y, membership_origin_px)
+    inner = slice(span, -span)
+    values = _sampled(colour, samples_x[:, inner], samples_y[:, inner], colour_origin_px)
+    differences = (values[:, 1:] - values[:, :-1]) * channel_units
+    changes = np.sqrt((differences * differences).sum(axis=-1)) / step_px
+    falls = fruit[:, : -2 * span - 1] - fruit[:, 2 * span + 1 :]
+    chosen = np.argmax(changes * np.maximum(falls, 0.0), axis=1)
+    chosen = _climb(changes, chosen, 2 * span)
+    along, peak = _peak_at(changes, chosen, offsets, step_px)
+    outline = (peak >= min_step) & (falls[np.arange(len(falls)), chosen] >= min_fall)
+    moved = np.where(outline[:, None], along[:, None] * normals, 0.0)
+    edges = fit.inliers + moved
     refined = least_squares_ellipse(edges)
     if refined is None:
         return fit

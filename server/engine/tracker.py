@@ -30,15 +30,22 @@ import numpy as np
 from server.engine.camera import CameraIntrinsics
 from server.engine.decision import DecisionConfig, DecisionMatrix, Expectation, Selection
 from server.engine.detector import (
+    LAB_UNITS_OF_LAB_U8,
     Candidate,
     DetectorConfig,
     detect_candidates,
     fruit_probability_of_chroma,
-    lab_planes,
+    lab_planes_of,
     logistic,
     warm_chroma_of,
 )
-from server.engine.ellipse_fit import EllipseFit, RansacConfig, ransac_ellipse, refine_to_edges
+from server.engine.ellipse_fit import (
+    EllipseFit,
+    RansacConfig,
+    ransac_ellipse,
+    refine_to_colour_edges,
+    refine_to_edges,
+)
 from server.engine.features import Ellipse
 
 BLACK_FRAME_MEAN_DN = 4.0
@@ -58,6 +65,16 @@ HUE_LEARNING_RATE = 0.2
 
 
 SATURATED_FRAME_MEAN_DN = 250.0
+COLOUR_EDGE_BLUR_PX = 1.0
+COLOUR_EDGE_KERNEL_PX = 5
+"""Gaussian blur (sigma px, kernel px) of the ROI's Lab planes before the colour edges are
+located: sensor noise would otherwise make single-pixel differences the strongest."""
+COLOUR_EDGE_SEARCH_PX = 3.0
+"""How far (px) along its normal an outline point may move onto a colour edge: the membership
+edge it starts from is within a pixel or two of the outline."""
+COLOUR_EDGE_MARGIN_PX = 4.0
+"""Margin (px) of the smoothed window beyond the farthest sample: the kernel's reach and one
+pixel of bilinear interpolation."""
 DECISION_DISPLAY_CELL_PX = 8
 """Cell size (px) of the decision matrix as shown to the operator: 80 x 60 cells at 640 x 480."""
 SKIN_LIKENESS_SOFTNESS = 0.3
@@ -89,6 +106,9 @@ class RoiColour:
 
     x0: int
     y0: int
+    lab: np.ndarray
+    """The crop in OpenCV's 8-bit Lab encoding as float32 (H x W x 3); times
+    LAB_UNITS_OF_LAB_U8, its differences are CIE76 colour differences."""
     lightness: np.ndarray
     a_star: np.ndarray
     b_star: np.ndarray
@@ -99,9 +119,11 @@ class RoiColour:
 
     @classmethod
     def of(cls, image_bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> RoiColour:
-        lightness, a_star, b_star = lab_planes(image_bgr[y0:y1, x0:x1])
+        lab = cv2.cvtColor(image_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2LAB).astype(np.float32)
+        lightness, a_star, b_star = lab_planes_of(lab)
         warm = warm_chroma_of(a_star, b_star)
-        return cls(x0, y0, lightness, a_star, b_star, warm, fruit_probability_of_chroma(warm))
+        fruit = fruit_probability_of_chroma(warm)
+        return cls(x0, y0, lab, lightness, a_star, b_star, warm, fruit)
 
     def pixel_indices(self, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the crop's pixels nearest to image points (N, 2) px, clamped."""
@@ -200,6 +222,12 @@ class TrackerConfig:
     """Once the target's skin colour is learned, a pixel counts as the target's only if its
     saturation along the skin's hue is at least this share of the skin's (see SkinColour)."""
 
+    colour_edges: bool = True
+    """After the membership edges, move the outline onto the strongest colour change along each
+    normal across which the membership falls (`refine_to_colour_edges`): the membership's fall
+    weighs only warm chroma and sits a little inside the skin. Along the scripted approaches
+    the median radius error goes from 0.17-0.49 % to 0.03-0.16 % in the built-in scenarios
+    (the pale Fuji field target 2.7 % -> 1.7 %), for about 15 % more time per frame."""
     decision_decay: float = 0.8
     five_dof: bool = False
     require_confirmation: bool = False
@@ -564,7 +592,36 @@ class AppleTracker:
         fit = ransac_ellipse(points, self._rng, ransac, prior=prior, gate_px=gate)
         if fit is None:
             return None, colour
-        return refine_to_edges(fit, membership, (colour.x0, colour.y0)), colour
+        fit = refine_to_edges(fit, membership, (colour.x0, colour.y0))
+        if self.config.colour_edges:
+            fit = self._on_colour_edges(fit, colour, membership)
+        return fit, colour
+
+    def _on_colour_edges(
+        self, fit: EllipseFit, colour: RoiColour, membership: np.ndarray
+    ) -> EllipseFit:
+        """`refine_to_colour_edges` on the ROI's Lab planes, smoothed only in the window the
+        outline's normals reach (the outline's bounding box: about 40 % of the ROI)."""
+        reach = COLOUR_EDGE_SEARCH_PX + COLOUR_EDGE_MARGIN_PX
+        origin = np.array([colour.x0, colour.y0])
+        low = np.maximum(np.floor(fit.inliers.min(axis=0) - origin - reach), 0).astype(int)
+        high = np.ceil(fit.inliers.max(axis=0) - origin + reach).astype(int) + 1
+        window = colour.lab[low[1] : high[1], low[0] : high[0]]
+        if min(window.shape[:2]) < COLOUR_EDGE_KERNEL_PX:
+            return fit
+        smoothed = cv2.GaussianBlur(
+            window, (COLOUR_EDGE_KERNEL_PX, COLOUR_EDGE_KERNEL_PX), COLOUR_EDGE_BLUR_PX
+        )
+        window_origin = (colour.x0 + int(low[0]), colour.y0 + int(low[1]))
+        return refine_to_colour_edges(
+            fit,
+            smoothed,
+            window_origin,
+            LAB_UNITS_OF_LAB_U8,
+            membership,
+            (colour.x0, colour.y0),
+            search_px=COLOUR_EDGE_SEARCH_PX,
+        )
 
     def _boundary_points(
         self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse
