@@ -339,14 +339,23 @@ def _peak_at(
     return offsets[best] + step_px / 2.0 + np.clip(shift, -0.5, 0.5) * step_px, peak
 
 
-def _highest_near(values: np.ndarray, start: np.ndarray, half_width: int) -> np.ndarray:
-    """Per row of ``values``, the index of the largest value within ``half_width`` samples of
-    the index ``start`` (N,) of that row."""
-    window = np.arange(-half_width, half_width + 1)
-    candidates = np.clip(start[:, None] + window[None, :], 0, values.shape[1] - 1)
+def _climb(values: np.ndarray, start: np.ndarray, steps: int) -> np.ndarray:
+    """From the indices ``start`` (N,) into the rows of ``values``, up to ``steps`` moves to
+    the larger neighbour while it is larger: the nearest local maximum uphill (not the largest
+    value nearby, which may be a neighbouring edge)."""
     rows = np.arange(len(values))
-    best = np.argmax(values[rows[:, None], candidates], axis=1)
-    return candidates[rows, best]
+    index = start.copy()
+    last = values.shape[1] - 1
+    for _ in range(steps):
+        here = values[rows, index]
+        left = np.maximum(index - 1, 0)
+        right = np.minimum(index + 1, last)
+        index = np.where(
+            values[rows, right] > np.maximum(here, values[rows, left]),
+            right,
+            np.where(values[rows, left] > here, left, index),
+        )
+    return index
 
 
 def refine_to_edges(
@@ -400,9 +409,10 @@ def refine_to_colour_edges(
     membership_origin_px) across it, from OUTLINE_FALL_SPAN_PX inside to as far outside: the
     outline parts fruit from what is not fruit, while the edge of a cast shadow or of a sunlit
     crescent on the skin parts fruit from fruit. The best-weighed change picks the edge; the
-    point moves to the largest colour change within OUTLINE_FALL_SPAN_PX of it (the weight
-    would pull it towards the membership's fall) if that change is at least ``min_step`` (Lab
-    units per px) with a fall of at least ``min_fall`` there; otherwise it stays where it is.
+    point moves to that edge's own colour peak, the nearest maximum of the colour change
+    uphill (the weight would pull it towards the membership's fall), if that peak is at least
+    ``min_step`` (Lab units per px) with a fall of at least ``min_fall`` there; otherwise it
+    stays where it is.
     """
     span = max(1, round(OUTLINE_FALL_SPAN_PX / step_px))
     offsets = np.arange(-search_px, search_px + step_px / 2, step_px)
@@ -414,7 +424,7 @@ def refine_to_colour_edges(
     changes = np.sqrt(np.einsum("ijk,ijk->ij", differences, differences)) / step_px
     falls = fruit[:, : -2 * span - 1] - fruit[:, 2 * span + 1 :]
     chosen = np.argmax(changes * np.maximum(falls, 0.0), axis=1)
-    chosen = _highest_near(changes, chosen, span)
+    chosen = _climb(changes, chosen, 2 * span)
     along, peak = _peak_at(changes, chosen, offsets, step_px)
     outline = (peak >= min_step) & (falls[np.arange(len(falls)), chosen] >= min_fall)
     moved = np.where(outline[:, None], along[:, None] * normals, 0.0)
