@@ -9,7 +9,9 @@ States (each transition carries a reason):
 - TRACKING: a circular ROI around the predicted target is the search space. Inside it the apple's
   colour membership is thresholded, its boundaries are traced as OpenCV contours without
   approximation (the Freeman chain code), the contour that belongs to the target is kept and an
-  ellipse is fitted to it with RANSAC (leaf edges, holes and specular blobs are outliers). The
+  ellipse is fitted to it with RANSAC (leaf edges, holes and specular blobs are outliers); its
+  inliers are moved onto the membership's steepest fall, then onto the colour edge there
+  (`refine_to_edges`, `refine_to_colour_edges`) and the ellipse refitted. The
   fit must stay consistent with the prediction (position and size), so that the tracker never
   silently switches to a neighbouring apple.
 - LOST: the target was not found in the ROI; the ROI grows step by step around the last known
