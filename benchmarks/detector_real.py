@@ -146,6 +146,14 @@ def load_ground_truth(dataset_dir: Path) -> dict[str, list[GroundTruth]]:
     return circles
 
 
+def _within_tolerance(distance_px, radius_error_px, truth: GroundTruth):
+    """The dataset README's matching rule for one truth: centre distance < CENTRE_TOLERANCE r_gt
+    and |r - r_gt| < RADIUS_TOLERANCE r_gt (px; floats or arrays)."""
+    return (distance_px < CENTRE_TOLERANCE * truth.r_px) & (
+        radius_error_px < RADIUS_TOLERANCE * truth.r_px
+    )
+
+
 def match(detections: list[Candidate], truths: list[GroundTruth]) -> list[tuple[int, int, float]]:
     """One-to-one matches (detection index, truth index, centre distance px), greedy by
     distance among the pairs within the centre and radius tolerances."""
@@ -153,9 +161,7 @@ def match(detections: list[Candidate], truths: list[GroundTruth]) -> list[tuple[
     for i, d in enumerate(detections):
         for j, g in enumerate(truths):
             distance = math.hypot(d.x_px - g.x_px, d.y_px - g.y_px)
-            if distance < CENTRE_TOLERANCE * g.r_px and abs(d.r_px - g.r_px) < (
-                RADIUS_TOLERANCE * g.r_px
-            ):
+            if _within_tolerance(distance, abs(d.r_px - g.r_px), g):
                 pairs.append((distance, i, j))
     used_detections: set[int] = set()
     used_truths: set[int] = set()
@@ -199,12 +205,7 @@ def _any_matches(circles_px: np.ndarray, truth: GroundTruth) -> bool:
     """Whether any circle (N x 3 px) is within the matching tolerances of the truth."""
     distance = np.hypot(circles_px[:, 0] - truth.x_px, circles_px[:, 1] - truth.y_px)
     radius_error = np.abs(circles_px[:, 2] - truth.r_px)
-    return bool(
-        (
-            (distance < CENTRE_TOLERANCE * truth.r_px)
-            & (radius_error < RADIUS_TOLERANCE * truth.r_px)
-        ).any()
-    )
+    return bool(_within_tolerance(distance, radius_error, truth).any())
 
 
 def miss_stage(stages: DetectionStages, truth: GroundTruth) -> str:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -23,6 +23,7 @@ from server.engine.spatial import make_transform, rotation_from_rpy, transform_p
 from server.hardware.orchard import populate
 from server.hardware.orchard.scene import (
     AppleSpec,
+    AppleVariety,
     BackgroundSpec,
     CameraNoiseSpec,
     DiseaseSpec,
@@ -137,7 +138,7 @@ class TargetConfig(_Section):
     """
 
     radius_m: Annotated[float, Field(ge=0.03, le=0.045)] = 0.038
-    variety: Literal["red", "yellow", "bicolour", "fuji"] = "red"
+    variety: AppleVariety = "red"
     start_distance_m: PositiveFloat = 0.5
     start_image_uv_px: Annotated[list[float], Field(min_length=2, max_length=2)] | None = None
     stem_dir: Vec3 = [0.0, 0.0, 1.0]
@@ -169,7 +170,7 @@ class AppleConfig(_Section):
 
     offset_m: Vec3
     radius_m: Annotated[float, Field(gt=0.0, le=0.08)] = 0.038
-    variety: Literal["red", "yellow", "bicolour", "fuji"] = "red"
+    variety: AppleVariety = "red"
     stem_dir: Vec3 = [0.0, 0.0, 1.0]
     texture_seed: int = 0
 

@@ -210,7 +210,7 @@ def warm_chroma_of(a_star: np.ndarray, b_star: np.ndarray) -> np.ndarray:
 def _fruit_ramp_of_lab_u8() -> np.ndarray:
     """The 1 x 4 affine map from OpenCV's 8-bit Lab (L, a* + 128, b* + 128) to the fruit ramp
     (warm chroma - FRUIT_CHROMA_LAB) / FRUIT_CHROMA_SOFTNESS_LAB: one cv2.transform pass over
-    the frame instead of splitting it into planes (half the time of `fruit_probability`)."""
+    the frame instead of splitting it into planes (a third less time for `fruit_probability`)."""
     axis = math.radians(WARM_HUE_AXIS_DEG)
     cos_t, sin_t = math.cos(axis), math.sin(axis)
     offset = -(128.0 * (cos_t + sin_t) + FRUIT_CHROMA_LAB)
@@ -271,7 +271,8 @@ def radius_bands(
     return [(min_radius_px * ratio**i, min_radius_px * ratio ** (i + 1)) for i in range(n_bands)]
 
 
-_OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+"""3 x 3 disc for the openings that remove one-pixel fringes from membership masks."""
 
 CANNY_HIGH = 220.0
 """Canny high threshold (Sobel L1 magnitude) on the 8-bit membership map (255 = fruit): an
@@ -291,7 +292,7 @@ def _hough_band(
     height, width = membership.shape
     size = (max(1, round(width * scale)), max(1, round(height * scale)))
     small = cv2.resize(membership, size, interpolation=cv2.INTER_AREA)
-    small = cv2.morphologyEx(small, cv2.MORPH_OPEN, _OPENING_KERNEL)
+    small = cv2.morphologyEx(small, cv2.MORPH_OPEN, OPENING_KERNEL)
     small = cv2.GaussianBlur((small * 255.0).astype(np.uint8), (0, 0), 1.0)
     sx, sy = width / size[0], height / size[1]
     r_lo, r_hi = r_lo_px * scale, r_hi_px * scale
@@ -399,8 +400,8 @@ range covers the width of a band and the Hough radius error."""
 
 FINE_SEARCH = _Search(0.025, (0.85, 1.15), 0.02, 2)
 """Two climbs of 0.025 r, then parabolic interpolation: sub-pixel centres and radii. Radii are
-stepped by 0.02 r (0.5-1 px at the refinement level) and interpolated: steps of 0.01 r cost a
-third more of the detector's time and gave the same F1 on the real photographs (0.479 against
+stepped by 0.02 r (0.5-1 px at the refinement level) and interpolated: steps of 0.01 r take
+twice the fine search's ray samples and gave the same F1 on the real photographs (0.479 against
 0.481)."""
 
 

@@ -33,6 +33,7 @@ from server.engine.camera import CameraIntrinsics
 from server.engine.decision import DecisionConfig, DecisionMatrix, Expectation, Selection
 from server.engine.detector import (
     LAB_UNITS_OF_LAB_U8,
+    OPENING_KERNEL,
     Candidate,
     DetectorConfig,
     detect_candidates,
@@ -54,7 +55,6 @@ BLACK_FRAME_MEAN_DN = 4.0
 FRAME_CHECK_STRIDE_PX = 4
 """The black / saturated frame test averages every 4th pixel of every 4th row: a sixteenth of
 the frame estimates its mean to well under a DN."""
-_OPENING_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 INNER_SAMPLE_PX = 3.0
 """How far inside a boundary point its colour is sampled (px)."""
 MIN_CHROMA_FOR_HUE = 8.0
@@ -229,7 +229,7 @@ class TrackerConfig:
     normal across which the membership falls (`refine_to_colour_edges`): the membership's fall
     weighs only warm chroma and sits a little inside the skin. Along the scripted approaches
     the median radius error goes from 0.17-0.49 % to 0.03-0.16 % in the built-in scenarios
-    (the pale Fuji field target 2.7 % -> 1.7 %), for about 15 % more time per frame."""
+    (the pale Fuji field target 2.7 % -> 1.7 %), for 10-20 % more time per frame."""
     decision_decay: float = 0.8
     five_dof: bool = False
     require_confirmation: bool = False
@@ -603,7 +603,7 @@ class AppleTracker:
         self, fit: EllipseFit, colour: RoiColour, membership: np.ndarray
     ) -> EllipseFit:
         """`refine_to_colour_edges` on the ROI's Lab planes, smoothed only in the window the
-        outline's normals reach (the outline's bounding box: about 40 % of the ROI)."""
+        outline's normals reach (the outline's bounding box: under half of the ROI)."""
         reach = COLOUR_EDGE_SEARCH_PX + COLOUR_EDGE_MARGIN_PX
         origin = np.array([colour.x0, colour.y0])
         low = np.maximum(np.floor(fit.inliers.min(axis=0) - origin - reach), 0).astype(int)
@@ -650,7 +650,7 @@ class AppleTracker:
         distance = np.sqrt((xx - prior.xc) ** 2 + (yy - prior.yc) ** 2)
         threshold = self._membership_threshold(membership, distance, prior)
         mask = (membership > threshold) & (distance <= roi.radius_px)
-        mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, _OPENING_KERNEL)
+        mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, OPENING_KERNEL)
         contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
         points = self._target_boundary(contours, prior, (width, height))
         if points is not None and self._hue_range_deg is not None:
