@@ -10,8 +10,9 @@ so that no parameter has to be tuned per image. This module implements that sear
    bicolour skin above; shadows darken but keep the hue.
 2. Coarse to fine Hough: the radius range is split into bands of at most `band_ratio`; each band
    is searched on a copy of the membership map downscaled so that its smallest radius becomes
-   `hough_radius_px` (the speed knob), with cv2.HoughCircles passes whose accumulator threshold
-   demands a decreasing fraction of a full circle's outline.
+   `hough_radius_px` (the speed knob), with coarse-to-fine passes whose threshold demands a
+   decreasing fraction of a full circle's outline: one cv2.HoughCirclesWithAccumulator
+   transform at the loosest threshold, whose votes per circle tell the stricter passes it meets.
 3. Duplicates across passes and bands are merged (centre distance and radius ratio); how many
    passes found a circle is kept as evidence.
 4. Each merged circle with a fruit-to-background edge on at least a quarter of its rim is
@@ -75,7 +76,7 @@ class DetectorConfig:
     arbitrary photograph, from the image size (`for_image`). Speed knobs: `hough_radius_px`
     (the downscale of the coarse passes) and the finest of `boundary_fractions` (the loosest
     pass finds most circles and costs most, in the Hough transform and in the refinement). The
-    defaults take about 27 ms per 640 x 480 frame on one core (benchmarks/detector_real.py
+    defaults take about 25 ms per 640 x 480 frame on one core (benchmarks/detector_real.py
     prints the figure; this VM's timings drift by tens of percent).
     """
 
@@ -91,8 +92,10 @@ class DetectorConfig:
     `benchmarks/detector_split.py`), but its coarser circles miss the prefilter on an apple
     with a leaf over 30-50 % of its outline (tests/test_detector.py)."""
     boundary_fractions: tuple[float, ...] = (0.6, 0.4, 0.25)
-    """Accumulator thresholds of the passes, coarse to fine, as a fraction of the votes a
-    complete, ideal circle at the band's smallest radius collects (about pi r)."""
+    """Vote thresholds of the passes, coarse to fine, as a fraction of the votes a complete,
+    ideal circle collects (about pi r): the loosest is the transform's accumulator threshold
+    at the band's smallest radius, the stricter ones are applied to each circle's votes at its
+    own radius (`_hough_band`)."""
     min_edge_drop: float = 0.25
     """Smallest fall of fruit membership across the boundary on one ray for it to count as an
     apple outline there."""
@@ -108,7 +111,8 @@ class DetectorConfig:
     boundary support, the paper's tracker loses apples with more than half of the outline
     hidden. 0 switches the test off."""
     max_candidates: int = 64
-    """Upper bound on Hough circles kept per pass (bounds the run time on cluttered images)."""
+    """Upper bound on Hough circles kept per radius band, most central votes first (bounds the
+    run time on cluttered images)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.min_radius_px) and math.isfinite(self.max_radius_px)):
@@ -243,13 +247,14 @@ def fruit_probability_of_chroma(warm_chroma_lab: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _HoughCircle:
-    """A circle from one Hough pass, in full-resolution px, with the pass that found it."""
+    """A circle from one band's Hough transform, in full-resolution px, with how many of the
+    coarse-to-fine passes its votes meet (strictest first: 1 = only the loosest)."""
 
     x_px: float
     y_px: float
     r_px: float
     band: int
-    pass_index: int
+    passes_met: int
 
 
 @dataclass
@@ -281,45 +286,74 @@ where membership falls by about 0.3, the smallest contrast an apple is accepted 
 
 
 def _hough_band(
-    membership: np.ndarray, band: int, r_lo_px: float, r_hi_px: float, config: DetectorConfig
+    small_membership: np.ndarray,
+    band: int,
+    r_lo_px: float,
+    r_hi_px: float,
+    config: DetectorConfig,
+    full_size: tuple[int, int],
 ) -> list[_HoughCircle]:
-    """All passes of one radius band on a copy downscaled to the band's coarse scale.
+    """The passes of one radius band, on the membership map downscaled to the band's coarse
+    scale (`_band_images`), from one accumulator.
 
     A 3 x 3 opening removes the thin colour fringes JPEG and lens aberration leave along
     high-contrast leaf and wire edges; apples at this scale are 2 hough_radius_px or more across.
+    The transform runs once, at the loosest pass's threshold; the votes OpenCV reports for each
+    circle (edge points at its radius) say which stricter passes it meets: a pass demands votes
+    for `boundary_fractions[k]` of the circle's full outline (pi r, see `boundary_fractions`).
+    One transform per pass (three) costs twice as much; on the real photographs the two give
+    the same F1 (fuji_sfm 0.525, benchmarks/detector_split.py) and the one transform a mean
+    centre error of 10.6 px against 10.0 (six more of the 107 matches are fragments).
     """
+    width, height = full_size
+    sx, sy = width / small_membership.shape[1], height / small_membership.shape[0]
     scale = min(1.0, config.hough_radius_px / r_lo_px)
-    height, width = membership.shape
-    size = (max(1, round(width * scale)), max(1, round(height * scale)))
-    small = cv2.resize(membership, size, interpolation=cv2.INTER_AREA)
-    small = cv2.morphologyEx(small, cv2.MORPH_OPEN, OPENING_KERNEL)
-    small = cv2.GaussianBlur((small * 255.0).astype(np.uint8), (0, 0), 1.0)
-    sx, sy = width / size[0], height / size[1]
     r_lo, r_hi = r_lo_px * scale, r_hi_px * scale
-    found: list[_HoughCircle] = []
-    for pass_index, fraction in enumerate(config.boundary_fractions):
-        circles = cv2.HoughCircles(
-            small,
-            cv2.HOUGH_GRADIENT,
-            dp=1,
-            minDist=r_lo,
-            param1=CANNY_HIGH,
-            param2=max(4.0, fraction * math.pi * r_lo),
-            minRadius=math.floor(r_lo),
-            maxRadius=math.ceil(r_hi),
-        )
-        if circles is None:
-            continue
-        for x, y, r in circles[0, : config.max_candidates]:
-            found.append(_HoughCircle(x * sx, y * sy, r * (sx + sy) / 2, band, pass_index))
+    small = cv2.morphologyEx(small_membership, cv2.MORPH_OPEN, OPENING_KERNEL)
+    small = cv2.GaussianBlur((small * 255.0).astype(np.uint8), (0, 0), 1.0)
+    circles = cv2.HoughCirclesWithAccumulator(
+        small,
+        cv2.HOUGH_GRADIENT,
+        dp=1,
+        minDist=r_lo,
+        param1=CANNY_HIGH,
+        param2=max(4.0, min(config.boundary_fractions) * math.pi * r_lo),
+        minRadius=math.floor(r_lo),
+        maxRadius=math.ceil(r_hi),
+    )
+    if circles is None:
+        return []
+    strict_first = sorted(config.boundary_fractions, reverse=True)
+    found = []
+    for x, y, r, votes in circles[0, : config.max_candidates]:
+        met = sum(1 for fraction in strict_first[:-1] if votes >= fraction * math.pi * r)
+        found.append(_HoughCircle(x * sx, y * sy, r * (sx + sy) / 2, band, met + 1))
     return found
 
 
+def _band_images(
+    membership: np.ndarray, bands: list[tuple[float, float]], hough_radius_px: float
+) -> Iterator[np.ndarray]:
+    """The membership map downscaled for each band, so that the band's smallest radius becomes
+    `hough_radius_px`: each copy is area-averaged from the previous one (the bands' scales
+    differ by `band_ratio`), in 55 % of the time of averaging every copy from the full frame
+    (1.4 against 2.6 ms at 640 x 480)."""
+    height, width = membership.shape
+    source = membership
+    for r_lo, _ in bands:
+        scale = min(1.0, hough_radius_px / r_lo)
+        size = (max(1, round(width * scale)), max(1, round(height * scale)))
+        if size != (source.shape[1], source.shape[0]):
+            source = cv2.resize(source, size, interpolation=cv2.INTER_AREA)
+        yield source
+
+
 def _cluster_passes(circles: list[_HoughCircle]) -> list[_Cluster]:
-    """Merge duplicate Hough circles, strictest pass first; a circle joins the first cluster
-    whose centre is within half the smaller radius and whose radius differs by less than a
-    factor 1.4 (the matching tolerance of a detection). The strictest circle represents it."""
-    ordered = sorted(circles, key=lambda c: c.pass_index)
+    """Merge duplicate Hough circles, those meeting the most passes first; a circle joins the
+    first cluster whose centre is within half the smaller radius and whose radius differs by
+    less than a factor 1.4 (the matching tolerance of a detection). The first circle of a
+    cluster represents it; the cluster collects every (band, pass) its circles meet."""
+    ordered = sorted(circles, key=lambda c: -c.passes_met)
     xyr = np.array([(c.x_px, c.y_px, c.r_px) for c in ordered]).reshape(-1, 3)
     small = np.minimum(xyr[:, None, 2], xyr[None, :, 2])
     large = np.maximum(xyr[:, None, 2], xyr[None, :, 2])
@@ -328,12 +362,13 @@ def _cluster_passes(circles: list[_HoughCircle]) -> list[_Cluster]:
     clusters: list[_Cluster] = []
     cluster_of = np.full(len(ordered), -1)  # index into clusters of its representative, or -1
     for i, c in enumerate(ordered):
+        passes = {(c.band, k) for k in range(c.passes_met)}
         joinable = cluster_of[:i][same[i, :i] & (cluster_of[:i] >= 0)]
         if len(joinable) == 0:
             cluster_of[i] = len(clusters)
-            clusters.append(_Cluster(c.x_px, c.y_px, c.r_px, {(c.band, c.pass_index)}))
+            clusters.append(_Cluster(c.x_px, c.y_px, c.r_px, passes))
         else:
-            clusters[joinable.min()].passes.add((c.band, c.pass_index))
+            clusters[joinable.min()].passes.update(passes)
     return clusters
 
 
@@ -783,10 +818,12 @@ def _hough_clusters(
 ) -> list[_Cluster]:
     """The coarse-to-fine Hough passes of every radius band, merged."""
     bands = radius_bands(config.min_radius_px, max_radius_px, config.band_ratio)
+    height, width = membership.shape
+    images = _band_images(membership, bands, config.hough_radius_px)
     circles = [
         circle
-        for band, (r_lo, r_hi) in enumerate(bands)
-        for circle in _hough_band(membership, band, r_lo, r_hi, config)
+        for band, ((r_lo, r_hi), image) in enumerate(zip(bands, images, strict=True))
+        for circle in _hough_band(image, band, r_lo, r_hi, config, (width, height))
     ]
     return _cluster_passes(circles)
 
