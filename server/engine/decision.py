@@ -204,4 +204,4 @@ class DecisionMatrix:
         gx = np.exp(-((cols - x_px) ** 2) / (2.0 * sigma_px**2))
         gy = np.exp(-((rows - y_px) ** 2) / (2.0 * sigma_px**2))
         c0, r0 = int(np.argmax(col_mask)), int(np.argmax(row_mask))
-        self.values[r0 : r0 + rows.size, c0 : c0 + cols.size] += amplitude * np.outer(gy, gx)
+        self.values[r0 : r0 + rows.size, c0 : c0 + cols.size] += np.outer(amplitude * gy, gx)

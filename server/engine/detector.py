@@ -185,13 +185,20 @@ def projected_radius_range_px(
 
 def lab_planes(image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """CIE L* (0-100), a* and b* of a BGR image (float32)."""
-    return lab_planes_of(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB).astype(np.float32))
+    return lab_planes_of_u8(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2LAB))
 
 
-def lab_planes_of(lab: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """CIE L* (0-100), a* and b* (float32) of an image in OpenCV's 8-bit Lab encoding, given
-    as a float32 array."""
-    return lab[..., 0] * np.float32(100.0 / 255.0), lab[..., 1] - 128.0, lab[..., 2] - 128.0
+def lab_planes_of_u8(lab_u8: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CIE L* (0-100), a* and b* (float32) of an image in OpenCV's 8-bit Lab encoding (uint8).
+    The planes are split apart before they are converted: contiguous planes convert faster
+    than the strided channels of a float copy of the image."""
+    lightness, a_u8, b_u8 = cv2.split(lab_u8)
+    offset = np.float32(128.0)
+    return (
+        lightness.astype(np.float32) * np.float32(100.0 / 255.0),
+        a_u8.astype(np.float32) - offset,
+        b_u8.astype(np.float32) - offset,
+    )
 
 
 def logistic(ramp: np.ndarray) -> np.ndarray:

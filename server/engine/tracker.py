@@ -38,7 +38,7 @@ from server.engine.detector import (
     DetectorConfig,
     detect_candidates,
     fruit_probability_of_chroma,
-    lab_planes_of,
+    lab_planes_of_u8,
     logistic,
     warm_chroma_of,
 )
@@ -108,8 +108,8 @@ class RoiColour:
 
     x0: int
     y0: int
-    lab: np.ndarray
-    """The crop in OpenCV's 8-bit Lab encoding as float32 (H x W x 3); times
+    lab_u8: np.ndarray
+    """The crop in OpenCV's 8-bit Lab encoding (H x W x 3 uint8); as float32 times
     LAB_UNITS_OF_LAB_U8, its differences are CIE76 colour differences."""
     lightness: np.ndarray
     a_star: np.ndarray
@@ -121,11 +121,13 @@ class RoiColour:
 
     @classmethod
     def of(cls, image_bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> RoiColour:
-        lab = cv2.cvtColor(image_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2LAB).astype(np.float32)
-        lightness, a_star, b_star = lab_planes_of(lab)
+        """The crop [y0:y1, x0:x1] of a BGR frame. The planes come from the 8-bit Lab planes
+        split apart (`lab_planes_of_u8`), without a float copy of the whole crop."""
+        lab_u8 = cv2.cvtColor(image_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2LAB)
+        lightness, a_star, b_star = lab_planes_of_u8(lab_u8)
         warm = warm_chroma_of(a_star, b_star)
         fruit = fruit_probability_of_chroma(warm)
-        return cls(x0, y0, lab, lightness, a_star, b_star, warm, fruit)
+        return cls(x0, y0, lab_u8, lightness, a_star, b_star, warm, fruit)
 
     def pixel_indices(self, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the crop's pixels nearest to image points (N, 2) px, clamped."""
@@ -293,6 +295,15 @@ def validate_frame(image_bgr: object, intrinsics: CameraIntrinsics) -> str | Non
     if mean > SATURATED_FRAME_MEAN_DN:
         return "frame is saturated"
     return None
+
+
+def _squared_distances_px2(x0: int, x1: int, y0: int, y1: int, prior: Ellipse) -> np.ndarray:
+    """Squared distance (px^2, float32) of every pixel of the crop [y0:y1, x0:x1] from the
+    predicted centre: one pass over the crop (the sum of a column and a row of squares), and
+    compared with squared radii no square root is needed."""
+    dx2 = ((np.arange(x0, x1) - prior.xc) ** 2).astype(np.float32)
+    dy2 = ((np.arange(y0, y1) - prior.yc) ** 2).astype(np.float32)
+    return dy2[:, None] + dx2[None, :]
 
 
 def ellipse_features_px(ellipse: Ellipse, five_dof: bool) -> np.ndarray:
@@ -608,7 +619,7 @@ class AppleTracker:
         origin = np.array([colour.x0, colour.y0])
         low = np.maximum(np.floor(fit.inliers.min(axis=0) - origin - reach), 0).astype(int)
         high = np.ceil(fit.inliers.max(axis=0) - origin + reach).astype(int) + 1
-        window = colour.lab[low[1] : high[1], low[0] : high[0]]
+        window = colour.lab_u8[low[1] : high[1], low[0] : high[0]].astype(np.float32)
         if min(window.shape[:2]) < COLOUR_EDGE_KERNEL_PX:
             return fit
         smoothed = cv2.GaussianBlur(
@@ -646,10 +657,9 @@ class AppleTracker:
         membership = cv2.GaussianBlur(
             self._target_membership(colour), (0, 0), self.config.membership_blur_px
         )
-        yy, xx = np.ogrid[y0:y1, x0:x1]
-        distance = np.sqrt((xx - prior.xc) ** 2 + (yy - prior.yc) ** 2)
-        threshold = self._membership_threshold(membership, distance, prior)
-        mask = (membership > threshold) & (distance <= roi.radius_px)
+        squared_distance = _squared_distances_px2(x0, x1, y0, y1, prior)
+        threshold = self._membership_threshold(membership, squared_distance, prior)
+        mask = (membership > threshold) & (squared_distance <= np.float32(roi.radius_px**2))
         mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, OPENING_KERNEL)
         contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
         points = self._target_boundary(contours, prior, (width, height))
@@ -734,16 +744,20 @@ class AppleTracker:
         self._skin = self._skin.blended(seen, rate)
 
     def _membership_threshold(
-        self, membership: np.ndarray, distance: np.ndarray, prior: Ellipse
+        self, membership: np.ndarray, squared_distance_px2: np.ndarray, prior: Ellipse
     ) -> float:
         """Half-way between the apple's membership (inside half the predicted radius) and its
         surroundings' (a ring outside it), so that greyish bark or a noisy backdrop next to the
-        apple does not merge with it; bounded so that a poor estimate cannot run away."""
-        radius = np.sqrt(prior.semi_major * prior.semi_minor)
+        apple does not merge with it; bounded so that a poor estimate cannot run away. Pixels
+        are placed by their squared distance (px^2) from the predicted centre."""
+        radius2 = prior.semi_major * prior.semi_minor
         step = STATISTICS_STEP_PX
-        membership, distance = membership[::step, ::step], distance[::step, ::step]
-        inside = membership[distance <= 0.5 * radius]
-        outside = membership[(distance >= 1.25 * radius) & (distance <= 1.6 * radius)]
+        membership, distance2 = membership[::step, ::step], squared_distance_px2[::step, ::step]
+        inside = membership[distance2 <= np.float32(0.5**2 * radius2)]
+        ring = (distance2 >= np.float32(1.25**2 * radius2)) & (
+            distance2 <= np.float32(1.6**2 * radius2)
+        )
+        outside = membership[ring]
         if inside.size == 0 or outside.size == 0:
             return self.config.membership_threshold
         midpoint = 0.5 * (float(np.median(inside)) + float(np.median(outside)))
