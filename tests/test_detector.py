@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import cv2
@@ -12,11 +13,15 @@ from server.engine.camera import CameraIntrinsics
 from server.engine.detector import (
     Candidate,
     DetectorConfig,
+    _band_images,
+    _hough_band,
     _outline_support,
     detect_candidates,
     detection_stages,
+    lab_planes_of_u8,
     plain_hough_baseline,
     projected_radius_range_px,
+    radius_bands,
 )
 from server.engine.features import sphere_image_ellipse_px
 
@@ -315,3 +320,62 @@ def test_outline_test_rejects_a_fruit_coloured_circle_without_a_radial_edge() ->
     assert support[0] >= 0.9, support
     assert support[1] < 0.1, support
     assert support[2] < CONFIG.min_outline_support, support
+
+
+def _disc_membership_with_wedge(hidden_deg: float) -> np.ndarray:
+    """Membership map of a disc (centre 100, 100, radius 30 px) with a wedge from its centre
+    cleared over `hidden_deg` of its outline (a leaf, as the membership sees it)."""
+    membership = np.zeros((200, 200), np.float32)
+    cv2.circle(membership, (100, 100), 30, 1.0, -1, cv2.LINE_AA)
+    if hidden_deg:
+        angles = np.radians(np.linspace(0.0, hidden_deg, 40))
+        wedge = [(100, 100)] + [
+            (round(100 + 80 * math.cos(a)), round(100 + 80 * math.sin(a))) for a in angles
+        ]
+        cv2.fillPoly(membership, [np.array(wedge, np.int32)], 0.0)
+    return membership
+
+
+def test_hough_passes_met_fall_with_the_hidden_share_of_the_outline() -> None:
+    """One transform gives each circle the stricter passes its votes meet: a whole disc meets
+    all three (0.6, 0.4 and 0.25 of its outline), and hiding more of the outline never raises
+    the count; with five sixths hidden it meets fewer than all."""
+    config = DetectorConfig(min_radius_px=20.0, max_radius_px=40.0)
+    bands = radius_bands(config.min_radius_px, config.max_radius_px, config.band_ratio)
+    met = []
+    for hidden_deg in (0, 90, 180, 240, 270, 300):
+        image = next(_band_images(_disc_membership_with_wedge(hidden_deg), bands, 12.0))
+        circles = _hough_band(image, 0, *bands[0], config, (200, 200))
+        disc = min(circles, key=lambda c: math.hypot(c.x_px - 100.0, c.y_px - 100.0))
+        assert math.hypot(disc.x_px - 100.0, disc.y_px - 100.0) < 0.2 * 30.0, disc
+        met.append(disc.passes_met)
+    assert met[0] == len(config.boundary_fractions), met
+    assert all(a >= b for a, b in itertools.pairwise(met)), met
+    assert met[-1] < met[0], met
+
+
+def test_band_images_match_downscaling_the_full_frame() -> None:
+    """Each band's copy is averaged from the previous band's, not from the full frame: on a
+    smooth map (a blurred disc) the two have the same sizes and agree to 5 % of the
+    membership's range (the difference is largest on the outline)."""
+    membership = cv2.GaussianBlur(_disc_membership_with_wedge(0), (0, 0), 2.0)
+    bands = radius_bands(8.0, 90.0, 2.0)
+    for (r_lo, _), chained in zip(bands, _band_images(membership, bands, 6.0), strict=True):
+        scale = min(1.0, 6.0 / r_lo)
+        size = (max(1, round(200 * scale)), max(1, round(200 * scale)))
+        direct = cv2.resize(membership, size, interpolation=cv2.INTER_AREA)
+        assert chained.shape == direct.shape
+        assert np.abs(chained - direct).max() < 0.05
+
+
+def test_lab_planes_match_opencv_float_conversion() -> None:
+    """L*, a* and b* from the 8-bit Lab encoding agree with OpenCV's floating-point conversion
+    (L* 0-100, a* and b* signed) to within the 8-bit encoding's rounding (0.4 L* units and one
+    unit of a* and b*, plus the rounding of the conversion itself)."""
+    rng = np.random.default_rng(7)
+    image = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    lightness, a_star, b_star = lab_planes_of_u8(cv2.cvtColor(image, cv2.COLOR_BGR2LAB))
+    exact = cv2.cvtColor(image.astype(np.float32) / 255.0, cv2.COLOR_BGR2LAB)
+    assert np.abs(lightness - exact[..., 0]).max() <= 0.5
+    assert np.abs(a_star - exact[..., 1]).max() <= 1.5
+    assert np.abs(b_star - exact[..., 2]).max() <= 1.5
