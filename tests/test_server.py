@@ -243,6 +243,50 @@ def test_decision_matrix_peaks_on_the_tracked_apple(server):
     assert abs(col - x_px / 8) <= 2 and abs(row - y_px / 8) <= 2, ((row, col), (x_px, y_px))
 
 
+def test_a_tap_selects_the_candidate_under_it_and_elsewhere_searches(server):
+    """POST /target with the tapped point: inside a candidate's disc the server selects that
+    candidate from its own latest list (a client's candidate ids index a list the server
+    renews every frame) and names the circle it selected, which is the one the loop logs; a
+    tap away from every candidate starts a search at that point."""
+    client, tokens = server
+    operator = _auth(tokens["operator"])
+
+    def candidates():
+        listed = client.get("/api/v1/candidates", headers=operator).json()["candidates"]
+        return listed or None
+
+    listed = _wait(candidates, 20.0)
+    assert listed, "no candidate to tap"
+    lease = client.post("/api/v1/lease", json={"take_over": True}, headers=operator)
+    assert lease.status_code == 200
+    try:
+        tapped = listed[0]
+        point = {"u_px": tapped["x"] + 0.3 * tapped["r"], "v_px": tapped["y"]}
+        reply = client.post("/api/v1/target", json=point, headers=operator)
+        assert reply.status_code == 202, reply.text
+        detail = reply.json()["detail"]
+        assert "selected: centre (" in detail, detail
+        x_px, y_px = (float(v) for v in detail.split("centre (")[1].split(")")[0].split(","))
+        assert np.hypot(x_px - tapped["x"], y_px - tapped["y"]) < tapped["r"]
+        logged = _wait(
+            lambda: client.get(
+                "/api/v1/logs", params={"q": "operator selected the candidate"}, headers=operator
+            ).json()["logs"],
+            5.0,
+        )
+        assert logged and f"({x_px:.0f}, {y_px:.0f}) px" in logged[0]["message"], logged
+
+        corner = {"u_px": 3.0, "v_px": 3.0}
+        assert all(np.hypot(c["x"] - 3.0, c["y"] - 3.0) > c["r"] for c in listed)
+        reply = client.post("/api/v1/target", json=corner, headers=operator)
+        assert (
+            reply.status_code == 202
+            and "searching for the apple at (3, 3) px" in reply.json()["detail"]
+        )
+    finally:
+        client.delete("/api/v1/lease", headers=operator)
+
+
 def test_deadman_stops_the_arm_when_the_heartbeat_stops(server):
     client, tokens = server
     operator = _auth(tokens["operator"])

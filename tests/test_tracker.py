@@ -302,3 +302,30 @@ def test_colour_edges_skip_a_shadow_edge_on_the_skin() -> None:
     fit = refine_to_colour_edges(start, lab, (0, 0), np.ones(3, np.float32), membership, (0, 0))
     assert fit.ellipse.semi_major == pytest.approx(radius, abs=0.15)
     assert fit.ellipse.semi_minor == pytest.approx(radius, abs=0.15)
+
+
+def draw_blush_apple(image: np.ndarray, x: float, y: float, r: float) -> None:
+    """A yellow apple whose left limb carries a red blush (the outer fifth of its radius)."""
+    height, width = image.shape[:2]
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    distance = np.hypot(xx - x, yy - y)
+    image[distance <= r] = (30, 150, 190)
+    image[(distance <= r) & (distance > 0.8 * r) & (xx < x)] = (30, 40, 170)
+
+
+def test_a_blush_limb_stays_in_the_outline() -> None:
+    """The skin learned from the middle of a bicolour apple is yellow; the red blush on its
+    limb is still the apple's outline: the fit rests on nearly all of it and is centred on the
+    drawn disc (dropping outline points whose inner side has another hue than the middle's
+    left 46 % of the outline and a 1.3 px error)."""
+    tracker = make_tracker()
+    tracker.select_candidate(Candidate(320.0, 240.0, 60.0, 1.0))
+    base = leafy_background(4)
+    for k in range(15):
+        image = base.copy()
+        x = 320.0 + 2.0 * k
+        draw_blush_apple(image, x, 240.0, 60.0)
+        result = tracker.process(image, k / 30.0)
+        assert result.tracked, result.reason
+    assert result.visible_fraction >= 0.8
+    assert np.hypot(result.ellipse_px.xc - x, result.ellipse_px.yc - 240.0) < 0.5

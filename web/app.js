@@ -293,8 +293,9 @@ $("camera").addEventListener("click", async (event) => {
   if (!state.me || !state.me.permissions.includes("select")) return;
   const { u, v } = imagePoint(event);
   if (u < 0 || v < 0 || u >= IMAGE_W || v >= IMAGE_H) return;
-  const hit = (state.status?.candidates || []).find((c) => Math.hypot(c.x - u, c.y - v) <= c.r);
-  const body = hit ? { candidate_id: hit.id } : { u_px: u, v_px: v };
+  // The tapped point, not a candidate id: the server selects the candidate under the point in
+  // its own latest list (ids index a list the server renews every frame).
+  const body = { u_px: u, v_px: v };
   await apiJson("/target", { method: "POST", body: JSON.stringify(body) }).catch(() => {});
 });
 

@@ -11,6 +11,7 @@ from fastapi.responses import FileResponse
 
 from server.api import schemas
 from server.api.auth import Principal, current_principal, require, require_lease
+from server.engine.detector import Candidate
 from server.runtime.host import ConflictError, EngineHost
 from server.runtime.lease import LeaseConflictError
 from server.runtime.snapshot import ACTIVE_STATES, Snapshot
@@ -181,19 +182,32 @@ def post_target(
     request: Request,
     principal: Principal = Depends(require_lease("select")),
 ) -> schemas.Accepted:
-    """Select the apple: a candidate id, or the image point (u, v) px the operator tapped."""
+    """Select the apple: a candidate id of the latest /candidates, or the image point (u, v) px
+    the operator tapped (the candidate whose disc holds it, else a search for an apple there).
+    The reply names the circle selected, so a client whose candidate list is older than the
+    server's sees which apple it got."""
     host = _host(request)
     try:
         if body.candidate_id is not None:
-            host.select_candidate(body.candidate_id)
-            detail = f"candidate {body.candidate_id} selected"
+            chosen = host.select_candidate(body.candidate_id)
+            detail = f"candidate {body.candidate_id} selected: {_circle(chosen)}"
         else:
-            host.pick(body.u_px, body.v_px)
-            detail = f"apple at ({body.u_px:.0f}, {body.v_px:.0f}) px picked"
+            chosen = host.pick(body.u_px, body.v_px)
+            point = f"({body.u_px:.0f}, {body.v_px:.0f}) px"
+            detail = (
+                f"searching for the apple at {point}"
+                if chosen is None
+                else f"the candidate under {point} selected: {_circle(chosen)}"
+            )
     except (KeyError, ValueError) as error:
         raise HTTPException(422, str(error).strip("'\"")) from error
     host.store.audit(principal.label, principal.role, "select", detail)
     return schemas.Accepted(detail=detail)
+
+
+def _circle(candidate: Candidate) -> str:
+    """A candidate's circle in words (px)."""
+    return f"centre ({candidate.x_px:.0f}, {candidate.y_px:.0f}) px, radius {candidate.r_px:.0f} px"
 
 
 @targets.post("/target/confirm", response_model=schemas.Accepted, status_code=202)

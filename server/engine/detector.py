@@ -111,8 +111,8 @@ class DetectorConfig:
     boundary support, the paper's tracker loses apples with more than half of the outline
     hidden. 0 switches the test off."""
     max_candidates: int = 64
-    """Upper bound on Hough circles kept per radius band, most central votes first (bounds the
-    run time on cluttered images)."""
+    """Upper bound on Hough circles kept per radius band, in OpenCV's order (the centres with
+    the most votes first; bounds the run time on cluttered images)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.min_radius_px) and math.isfinite(self.max_radius_px)):

@@ -55,15 +55,13 @@ BLACK_FRAME_MEAN_DN = 4.0
 FRAME_CHECK_STRIDE_PX = 4
 """The black / saturated frame test averages every 4th pixel of every 4th row: a sixteenth of
 the frame estimates its mean to well under a DN."""
-INNER_SAMPLE_PX = 3.0
-"""How far inside a boundary point its colour is sampled (px)."""
 MIN_CHROMA_FOR_HUE = 8.0
 """Lab chroma below which a pixel's hue is not trusted (glare, deep shade, grey)."""
-HUE_MARGIN_DEG = 15.0
 STATISTICS_STEP_PX = 2
 """Colour statistics (the membership threshold's medians, the skin model) use every second
 pixel in each direction: a quarter of the work, the same medians to well within their spread."""
-HUE_LEARNING_RATE = 0.2
+SKIN_LEARNING_RATE = 0.2
+"""Share of each frame's skin colour in the running average."""
 
 
 SATURATED_FRAME_MEAN_DN = 250.0
@@ -96,11 +94,6 @@ def saturation_of(chroma_lab: np.ndarray, lightness: np.ndarray) -> np.ndarray:
     return chroma_lab / (lightness + DARK_LIGHTNESS_LAB)
 
 
-def hue_and_chroma_of(a_star: np.ndarray, b_star: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Lab hue angle (deg, in (-180, 180]) and chroma of pixels given by a* and b*."""
-    return np.degrees(np.arctan2(b_star, a_star)), np.hypot(a_star, b_star)
-
-
 @dataclass(frozen=True)
 class RoiColour:
     """The colour planes of an image crop (origin x0, y0 px in the image), converted once per
@@ -128,12 +121,6 @@ class RoiColour:
         warm = warm_chroma_of(a_star, b_star)
         fruit = fruit_probability_of_chroma(warm)
         return cls(x0, y0, lab_u8, lightness, a_star, b_star, warm, fruit)
-
-    def pixel_indices(self, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rows and columns of the crop's pixels nearest to image points (N, 2) px, clamped."""
-        rows = np.clip(np.round(points_px[:, 1] - self.y0).astype(int), 0, self.fruit.shape[0] - 1)
-        cols = np.clip(np.round(points_px[:, 0] - self.x0).astype(int), 0, self.fruit.shape[1] - 1)
-        return rows, cols
 
 
 @dataclass(frozen=True)
@@ -349,7 +336,6 @@ class AppleTracker:
         self._pending: Selection | None = None
         self._settled = False
         """Whether the target's size is known from a fit (not only from a detection)."""
-        self._hue_range_deg: tuple[float, float] | None = None
         self._skin: SkinColour | None = None
         self._lost_target: Ellipse | None = None
         self._explicit = False
@@ -518,7 +504,6 @@ class AppleTracker:
         self._roi_radius_px = self.config.roi_scale * r
         self._pending = None
         self._settled = False
-        self._hue_range_deg = None
         self._skin = None
         self._lost_target = None
         self._set_state(TrackerState.TRACKING, reason)
@@ -663,8 +648,6 @@ class AppleTracker:
         mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, OPENING_KERNEL)
         contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
         points = self._target_boundary(contours, prior, (width, height))
-        if points is not None and self._hue_range_deg is not None:
-            points = self._same_colour_side(points, colour, prior)
         if points is None or len(points) < 6:
             return None
         return points, membership, colour
@@ -678,22 +661,6 @@ class AppleTracker:
         along a branch."""
         x, y = self.intrinsics.to_normalised(np.array([prior.xc, prior.yc]))
         return self.config.axis_ratio_tolerance / float(np.sqrt(1.0 + x * x + y * y))
-
-    def _same_colour_side(
-        self, points: np.ndarray, colour: RoiColour, prior: Ellipse
-    ) -> np.ndarray:
-        """Drop the boundary points whose inner side is fruit of another hue than the target's:
-        where a neighbouring apple of another colour touches the target, the merged outline's
-        foreign part goes before the fit. Points whose inner side is not fruit-coloured (a leaf
-        over a thin rim, glare, deep shade) stay."""
-        towards_centre = np.array([prior.xc, prior.yc]) - points
-        towards_centre /= np.maximum(np.linalg.norm(towards_centre, axis=1, keepdims=True), 1e-9)
-        rows, cols = colour.pixel_indices(points + INNER_SAMPLE_PX * towards_centre)
-        hue, chroma = hue_and_chroma_of(colour.a_star[rows, cols], colour.b_star[rows, cols])
-        fruit_like = colour.fruit[rows, cols] > 0.5
-        low, high = self._hue_range_deg
-        other_hue = (chroma > MIN_CHROMA_FOR_HUE) & ((hue < low) | (hue > high))
-        return points[~(fruit_like & other_hue)]
 
     def _target_membership(self, colour: RoiColour) -> np.ndarray:
         """Apple-colour membership of the ROI's pixels (float32 in [0, 1]). Once the target's
@@ -710,9 +677,12 @@ class AppleTracker:
 
     def _learn_skin(self, colour: RoiColour, ellipse: Ellipse) -> None:
         """Follow the target's skin colour from the inner part of the fitted outline (a
-        running average): its hue range (5th-95th percentile, widened by HUE_MARGIN_DEG), its
-        mean hue and its median saturation along that hue. Only fruit-coloured pixels count: a
-        leaf over the apple's middle is not its skin."""
+        running average): its mean hue and its median saturation along that hue. Only
+        fruit-coloured pixels of a trusted hue count: a leaf over the apple's middle is not its
+        skin. The skin is not one hue: a bicolour apple's blush and a shaded limb lie outside
+        the hues of its middle, so the skin weighs the membership (`_target_membership`)
+        rather than vetoing outline points by hue (which dropped a shaded red limb's whole arc
+        and left the fit on the lit crescent's inner edge: `outdoor-wind` seed 5)."""
         radius = 0.7 * np.sqrt(ellipse.semi_major * ellipse.semi_minor)
         height, width = colour.fruit.shape
         cx, cy = ellipse.xc - colour.x0, ellipse.yc - colour.y0
@@ -723,25 +693,14 @@ class AppleTracker:
         step = STATISTICS_STEP_PX
         window = (slice(y0, y1, step), slice(x0, x1, step))
         a_star, b_star = colour.a_star[window], colour.b_star[window]
-        hue, chroma = hue_and_chroma_of(a_star, b_star)
         yy, xx = np.ogrid[y0:y1:step, x0:x1:step]
         inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= radius**2
+        chroma = np.hypot(a_star, b_star)
         skin = inside & (chroma > MIN_CHROMA_FOR_HUE) & (colour.fruit[window] > 0.5)
-        coloured = hue[skin]
-        if coloured.size < 20:
+        if np.count_nonzero(skin) < 20:
             return
-        low, high = np.percentile(coloured, [5.0, 95.0])
-        observed = (float(low) - HUE_MARGIN_DEG, float(high) + HUE_MARGIN_DEG)
         seen = SkinColour.of(colour.lightness[window][skin], a_star[skin], b_star[skin])
-        rate = HUE_LEARNING_RATE
-        if self._hue_range_deg is None or self._skin is None:
-            self._hue_range_deg, self._skin = observed, seen
-            return
-        self._hue_range_deg = (
-            (1 - rate) * self._hue_range_deg[0] + rate * observed[0],
-            (1 - rate) * self._hue_range_deg[1] + rate * observed[1],
-        )
-        self._skin = self._skin.blended(seen, rate)
+        self._skin = seen if self._skin is None else self._skin.blended(seen, SKIN_LEARNING_RATE)
 
     def _membership_threshold(
         self, membership: np.ndarray, squared_distance_px2: np.ndarray, prior: Ellipse

@@ -23,6 +23,7 @@ import numpy as np
 
 from server.clock import WallClock
 from server.engine.controller import ControllerConfig
+from server.engine.detector import Candidate
 from server.engine.kinematics import MicoKinematics
 from server.engine.planning import AppleModel
 from server.engine.tracker import TrackResult
@@ -40,7 +41,7 @@ from server.runtime.loop import (
     StartJob,
     TickRecord,
 )
-from server.runtime.snapshot import ACTIVE_STATES, EngineState, Snapshot
+from server.runtime.snapshot import ACTIVE_STATES, CandidateView, EngineState, Snapshot
 from server.scenario import load_world
 from server.servo_run import loop_on_rig
 from server.store import Store
@@ -351,20 +352,42 @@ class EngineHost:
         self.loop.submit(CancelJob("cancelled by request"))
         return job
 
-    def select_candidate(self, candidate_id: int) -> None:
-        """The operator chose a candidate of the latest snapshot."""
-        snapshot = self.snapshot()
-        ids = {c.candidate_id for c in snapshot.candidates} if snapshot is not None else set()
-        if candidate_id not in ids:
-            raise KeyError(f"no candidate {candidate_id} in the latest frame")
-        self.loop.submit(SelectCandidate(candidate_id))
+    def select_candidate(self, candidate_id: int) -> Candidate:
+        """The operator chose a candidate of the latest snapshot by its id: the loop is handed
+        the candidate's circle, since its candidate list may be renewed before the command is
+        applied. Returns the circle selected."""
+        candidate = self._candidate(candidate_id, self.snapshot())
+        self.loop.submit(SelectCandidate(candidate))
+        return candidate
 
-    def pick(self, u_px: float, v_px: float) -> None:
-        """The operator tapped the image."""
+    def pick(self, u_px: float, v_px: float) -> Candidate | None:
+        """The operator tapped the image at (u, v) px: the candidate of the latest snapshot
+        whose disc holds the point is selected (the nearest centre if several do; returned),
+        else the tracker searches for an apple there (None)."""
         intrinsics = self.world.intrinsics
         if not (0 <= u_px < intrinsics.width_px and 0 <= v_px < intrinsics.height_px):
             raise ValueError(f"point ({u_px}, {v_px}) px is outside the image")
-        self.loop.submit(PickPoint(u_px, v_px))
+        snapshot = self.snapshot()
+        under = [
+            view
+            for view in (snapshot.candidates if snapshot is not None else ())
+            if np.hypot(view.x_px - u_px, view.y_px - v_px) <= view.r_px
+        ]
+        if not under:
+            self.loop.submit(PickPoint(u_px, v_px))
+            return None
+        view = min(under, key=lambda c: np.hypot(c.x_px - u_px, c.y_px - v_px))
+        candidate = _as_candidate(view)
+        self.loop.submit(SelectCandidate(candidate))
+        return candidate
+
+    @staticmethod
+    def _candidate(candidate_id: int, snapshot: Snapshot | None) -> Candidate:
+        """The circle of a candidate of a snapshot, by id; KeyError if it has none such."""
+        views = {c.candidate_id: c for c in snapshot.candidates} if snapshot is not None else {}
+        if candidate_id not in views:
+            raise KeyError(f"no candidate {candidate_id} in the latest frame")
+        return _as_candidate(views[candidate_id])
 
     def confirm(self) -> None:
         """Confirm the automatic selection; ConflictError if nothing awaits confirmation."""
@@ -384,10 +407,7 @@ class EngineHost:
                 np.asarray(m["inspect_point_base_m"], dtype=float),
             )
         candidate_id = target.get("candidate_id")
-        if candidate_id is not None:
-            ids = {c.candidate_id for c in snapshot.candidates} if snapshot else set()
-            if candidate_id not in ids:
-                raise KeyError(f"no candidate {candidate_id} in the latest frame")
+        candidate = None if candidate_id is None else self._candidate(candidate_id, snapshot)
         point = target.get("point_px")
         diameter = request.get("apple_diameter_m") or (
             2 * model.radius_m if model is not None else 2 * self.world.target.radius_m
@@ -397,7 +417,7 @@ class EngineHost:
             inspection_distance_m=request.get("inspection_distance_m", 0.2),
             apple_diameter_m=diameter,
             target_point_px=None if point is None else (float(point[0]), float(point[1])),
-            candidate_id=candidate_id,
+            candidate=candidate,
             apple_model=model,
             view_distance_m=request.get("view_distance_m", 0.5),
             inspection_normal_base=None if model is not None else self._default_normal(),
@@ -577,3 +597,8 @@ class EngineHost:
         self.store.add_logs(
             [(e.t_s + offset, e.t_s, e.level, e.message, e.state, e.job_id) for e in entries]
         )
+
+
+def _as_candidate(view: CandidateView) -> Candidate:
+    """The detector's candidate behind a published candidate view."""
+    return Candidate(view.x_px, view.y_px, view.r_px, view.score)

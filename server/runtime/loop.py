@@ -67,10 +67,11 @@ CONTROL_THREAD_PRIORITY = 10
 class JobSpec:
     """A servo job: which apple, how to approach it, and the goal.
 
-    The target is an image point the operator tapped (``target_point_px``), a candidate id of
-    the latest published candidates, or, with neither, the decision matrix's choice near the
-    principal point. With ``apple_model`` (the planner's sphere) the arm first moves in joint
-    space to the initial view pose on its normal at ``view_distance_m``; the model's normal (or
+    The target is an image point the operator tapped (``target_point_px``), a candidate (the
+    circle of one of the published candidates, resolved from its id when the job was
+    requested), or, with neither, the decision matrix's choice near the principal point. With
+    ``apple_model`` (the planner's sphere) the arm first moves in joint space to the initial
+    view pose on its normal at ``view_distance_m``; the model's normal (or
     ``inspection_normal_base``) then drives the secondary task.
     """
 
@@ -78,7 +79,7 @@ class JobSpec:
     inspection_distance_m: float = 0.2
     apple_diameter_m: float = 0.076
     target_point_px: tuple[float, float] | None = None
-    candidate_id: int | None = None
+    candidate: Candidate | None = None
     apple_model: AppleModel | None = None
     view_distance_m: float = 0.5
     """Initial view distance (m); without a model, the expected distance of the apple at the
@@ -132,9 +133,10 @@ class CancelJob:
 
 @dataclass(frozen=True)
 class SelectCandidate:
-    """The operator chose a candidate of the latest snapshot."""
+    """The operator chose a candidate of a published snapshot: its circle, not its index, so
+    that a candidate list renewed before the command is applied cannot swap the apple."""
 
-    candidate_id: int
+    candidate: Candidate
 
 
 @dataclass(frozen=True)
@@ -162,7 +164,6 @@ class _Job:
     servo_started_s: float | None = None
     converged_at_s: float | None = None
     untracked_since_s: float | None = None
-    candidate: Candidate | None = None
 
 
 @dataclass
@@ -379,18 +380,16 @@ class ServoLoop:
             self._vision(lambda tracker: tracker.pick(u, v))
             self._log("INFO", f"operator picked ({u:.0f}, {v:.0f}) px")
         elif isinstance(command, SelectCandidate):
-            candidate = self._candidate(command.candidate_id)
-            self._vision(lambda tracker: tracker.select_candidate(candidate))
-            self._log("INFO", f"operator selected candidate {command.candidate_id}")
+            chosen = command.candidate
+            self._vision(lambda tracker: tracker.select_candidate(chosen))
+            self._log(
+                "INFO",
+                f"operator selected the candidate at ({chosen.x_px:.0f}, {chosen.y_px:.0f}) px, "
+                f"r {chosen.r_px:.0f} px",
+            )
         elif isinstance(command, Confirm):
             self._vision(lambda tracker: tracker.confirm())
             self._log("INFO", "operator confirmed the selection")
-
-    def _candidate(self, candidate_id: int) -> Candidate:
-        candidates = () if self._result is None else self._result.candidates
-        if not 0 <= candidate_id < len(candidates):
-            raise ValueError(f"no candidate {candidate_id} (there are {len(candidates)})")
-        return candidates[candidate_id]
 
     def _start(self, spec: JobSpec, now: float) -> None:
         if self.state in ACTIVE_STATES:
@@ -400,8 +399,7 @@ class ServoLoop:
             apple_diameter_m=spec.apple_diameter_m,
             inspection_distance_m=spec.inspection_distance_m,
         )
-        candidate = None if spec.candidate_id is None else self._candidate(spec.candidate_id)
-        self._job = _Job(spec, controller, now, candidate=candidate)
+        self._job = _Job(spec, controller, now)
         self._monitor = ConvergenceMonitor(
             controller.convergence_threshold,
             controller.settle_s,
@@ -443,7 +441,7 @@ class ServoLoop:
         spec = self._job.spec
         explicit = (
             spec.target_point_px is not None
-            or self._job.candidate is not None
+            or spec.candidate is not None
             or spec.apple_model is not None
             or spec.require_confirmation
         )
@@ -454,8 +452,8 @@ class ServoLoop:
             )
             if spec.target_point_px is not None:
                 tracker.restart(*spec.target_point_px)
-            if self._job.candidate is not None:
-                tracker.select_candidate(self._job.candidate)
+            if spec.candidate is not None:
+                tracker.select_candidate(spec.candidate)
             with self._vision_lock:
                 self.tracker = tracker
                 self._pending_results = []
