@@ -254,13 +254,15 @@ def fruit_probability_of_chroma(warm_chroma_lab: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _HoughCircle:
-    """A circle from one band's Hough transform, in full-resolution px, with how many of the
-    coarse-to-fine passes its votes meet (strictest first: 1 = only the loosest)."""
+    """A circle from one band's Hough transform, in full-resolution px, with its votes as a
+    fraction of a full outline's (pi r at the band's scale) and how many of the coarse-to-fine
+    passes they meet (strictest first: 1 = only the loosest)."""
 
     x_px: float
     y_px: float
     r_px: float
     band: int
+    outline_votes: float
     passes_met: int
 
 
@@ -333,8 +335,9 @@ def _hough_band(
     strict_first = sorted(config.boundary_fractions, reverse=True)
     found = []
     for x, y, r, votes in circles[0, : config.max_candidates]:
-        met = sum(1 for fraction in strict_first[:-1] if votes >= fraction * math.pi * r)
-        found.append(_HoughCircle(x * sx, y * sy, r * (sx + sy) / 2, band, met + 1))
+        outline_votes = float(votes) / (math.pi * r)
+        met = sum(1 for fraction in strict_first[:-1] if outline_votes >= fraction)
+        found.append(_HoughCircle(x * sx, y * sy, r * (sx + sy) / 2, band, outline_votes, met + 1))
     return found
 
 
@@ -356,11 +359,13 @@ def _band_images(
 
 
 def _cluster_passes(circles: list[_HoughCircle]) -> list[_Cluster]:
-    """Merge duplicate Hough circles, those meeting the most passes first; a circle joins the
-    first cluster whose centre is within half the smaller radius and whose radius differs by
-    less than a factor 1.4 (the matching tolerance of a detection). The first circle of a
-    cluster represents it; the cluster collects every (band, pass) its circles meet."""
-    ordered = sorted(circles, key=lambda c: -c.passes_met)
+    """Merge duplicate Hough circles, the best-voted first (the largest share of a full
+    outline); a circle joins the first cluster whose centre is within half the smaller radius
+    and whose radius differs by less than a factor 1.4 (the matching tolerance of a
+    detection). The first circle of a cluster represents it, so that of a whole apple's circle
+    and a fragment's that merge, the whole one is refined; the cluster collects every (band,
+    pass) its circles meet."""
+    ordered = sorted(circles, key=lambda c: -c.outline_votes)
     xyr = np.array([(c.x_px, c.y_px, c.r_px) for c in ordered]).reshape(-1, 3)
     small = np.minimum(xyr[:, None, 2], xyr[None, :, 2])
     large = np.maximum(xyr[:, None, 2], xyr[None, :, 2])
