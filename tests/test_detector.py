@@ -14,7 +14,9 @@ from server.engine.detector import (
     Candidate,
     DetectorConfig,
     _band_images,
+    _cluster_passes,
     _hough_band,
+    _HoughCircle,
     _outline_support,
     detect_candidates,
     detection_stages,
@@ -379,3 +381,16 @@ def test_lab_planes_match_opencv_float_conversion() -> None:
     assert np.abs(lightness - exact[..., 0]).max() <= 0.5
     assert np.abs(a_star - exact[..., 1]).max() <= 1.5
     assert np.abs(b_star - exact[..., 2]).max() <= 1.5
+
+
+def test_a_whole_apples_circle_represents_the_cluster_it_shares_with_a_fragment() -> None:
+    """Circles of the fuji field scene (seed 3): a fragment's circle from the finer band,
+    meeting all passes with 70 % of a full outline's votes, and the whole apple's from the
+    coarser band with 106 %, close enough to merge. The whole one represents the cluster (the
+    fragment did, and the tracker lost the 24 px circle refined from it seven times)."""
+    fragment = _HoughCircle(326.0, 227.0, 30.0, band=0, outline_votes=0.70, passes_met=3)
+    whole = _HoughCircle(335.0, 231.0, 39.0, band=1, outline_votes=1.06, passes_met=3)
+    for circles in ([fragment, whole], [whole, fragment]):
+        (cluster,) = _cluster_passes(circles)
+        assert (cluster.x_px, cluster.y_px, cluster.r_px) == (335.0, 231.0, 39.0)
+        assert cluster.passes == {(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)}
