@@ -76,7 +76,7 @@ class DetectorConfig:
     arbitrary photograph, from the image size (`for_image`). Speed knobs: `hough_radius_px`
     (the downscale of the coarse passes) and the finest of `boundary_fractions` (the loosest
     pass finds most circles and costs most, in the Hough transform and in the refinement). The
-    defaults take about 25 ms per 640 x 480 frame on one core (benchmarks/detector_real.py
+    defaults take about 20 ms per 640 x 480 frame on one core (benchmarks/detector_real.py
     prints the figure; this VM's timings drift by tens of percent).
     """
 
@@ -310,9 +310,10 @@ def _hough_band(
     The transform runs once, at the loosest pass's threshold; the votes OpenCV reports for each
     circle (edge points at its radius) say which stricter passes it meets: a pass demands votes
     for `boundary_fractions[k]` of the circle's full outline (pi r, see `boundary_fractions`).
-    One transform per pass (three) costs twice as much; on the real photographs the two give
-    the same F1 (fuji_sfm 0.525, benchmarks/detector_split.py) and the one transform a mean
-    centre error of 10.6 px against 10.0 (six more of the 107 matches are fragments).
+    One transform per pass (three) costs twice as much; on the real photographs
+    (benchmarks/detector_split.py) three gave fuji_sfm F1 0.525 and a mean centre error of
+    10.0 px, one (with the best-voted circle representing a cluster, `_cluster_passes`) 0.533
+    and 10.0 px.
     """
     width, height = full_size
     sx, sy = width / small_membership.shape[1], height / small_membership.shape[0]
