@@ -329,3 +329,25 @@ def test_a_blush_limb_stays_in_the_outline() -> None:
         assert result.tracked, result.reason
     assert result.visible_fraction >= 0.8
     assert np.hypot(result.ellipse_px.xc - x, result.ellipse_px.yc - 240.0) < 0.5
+
+
+@pytest.mark.parametrize(
+    ("target_bgr", "neighbour_bgr"),
+    [((40, 200, 230), (30, 40, 200)), ((30, 40, 200), (40, 200, 230)), ((40, 120, 220), RED_BGR)],
+    ids=["yellow-by-red", "red-by-yellow", "orange-by-red"],
+)
+def test_identity_kept_with_a_touching_apple_of_another_colour(target_bgr, neighbour_bgr) -> None:
+    """A neighbour of another colour touches the target and drifts across it: the learned skin
+    keeps the neighbour's outline out of the fit, which stays on the drawn target."""
+    tracker = make_tracker()
+    base = leafy_background(3)
+    tracker.select_candidate(Candidate(280.0, 240.0, 40.0, 1.0))
+    for k in range(30):
+        image = base.copy()
+        x = 280.0 + 3.0 * k
+        for cx, cy, bgr in ((x, 240.0, target_bgr), (x + 78.0, 240.0 + 0.5 * k, neighbour_bgr)):
+            centre = (round(cx * 16), round(cy * 16))
+            cv2.circle(image, centre, round(40.0 * 16), bgr, -1, cv2.LINE_AA, 4)
+        result = tracker.process(image, k / 30.0)
+        assert result.tracked, result.reason
+        assert np.hypot(result.ellipse_px.xc - x, result.ellipse_px.yc - 240.0) < 1.0
