@@ -41,6 +41,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from server.engine.ellipse_fit import parabolic_offset
+
 WARM_HUE_AXIS_DEG = 15.0
 """Lab hue angle (deg) of the warm axis. Projected on an axis at angle t, a colour of hue h and
 chroma C gives C cos(h - t): green leaves (h ~ 105-140 deg) and blue sky (h ~ 240-290 deg) must
@@ -87,7 +89,8 @@ class DetectorConfig:
     hough_radius_px: float = 12.0
     """Each band is downscaled so that its smallest radius becomes this (px): the speed knob of
     the coarse passes (smaller is faster and coarser; the refinement restores full precision).
-    10 px costs 14 % less of the detector's time and the real photographs cannot tell the two
+    Measured with three Hough transforms per band (before the one-transform passes): 10 px
+    cost 14 % less of the detector's time and the real photographs could not tell the two
     apart (fuji_sfm F1 0.540 against 0.525, inside the 90 % bootstrap interval 0.46-0.60 of
     `benchmarks/detector_split.py`), but its coarser circles miss the prefilter on an apple
     with a leaf over 30-50 % of its outline (tests/test_detector.py)."""
@@ -520,21 +523,11 @@ def _sample_rays(
     return samples.reshape(len(circles), n_rays, t, *level_image.shape[2:])
 
 
-def _parabolic_offset(left: np.ndarray, mid: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """Sub-sample position in [-0.5, 0.5] of the maxima `mid` between their neighbours."""
-    curvature = left - 2.0 * mid + right
-    concave = curvature < 0
-    offset = np.where(concave, 0.5 * (left - right) / np.where(concave, curvature, -1.0), 0.0)
-    return np.clip(offset, -0.5, 0.5)
-
-
 def _peak_with_offset(values: np.ndarray, index: np.ndarray) -> np.ndarray:
     """Sub-sample offsets of the maxima at `index` along the last axis of 2-D `values`."""
     rows = np.arange(len(values))
     inner = np.clip(index, 1, values.shape[1] - 2)
-    offset = _parabolic_offset(
-        values[rows, inner - 1], values[rows, inner], values[rows, inner + 1]
-    )
+    offset = parabolic_offset(values[rows, inner - 1], values[rows, inner], values[rows, inner + 1])
     return np.where(inner == index, offset, 0.0)
 
 

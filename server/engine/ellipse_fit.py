@@ -324,6 +324,15 @@ def _strongest_change(
     return _peak_at(changes, np.argmax(changes, axis=1), offsets, step_px)
 
 
+def parabolic_offset(left: np.ndarray, mid: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Sub-sample position in [-0.5, 0.5] of the maxima `mid` between their neighbours: the
+    vertex of the parabola through the three samples (0 where they are not concave)."""
+    curvature = left - 2.0 * mid + right
+    concave = curvature < 0
+    offset = np.where(concave, 0.5 * (left - right) / np.where(concave, curvature, -1.0), 0.0)
+    return np.clip(offset, -0.5, 0.5)
+
+
 def _peak_at(
     changes: np.ndarray, best: np.ndarray, offsets: np.ndarray, step_px: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -332,11 +341,8 @@ def _peak_at(
     left = changes[rows, np.clip(best - 1, 0, changes.shape[1] - 1)]
     right = changes[rows, np.clip(best + 1, 0, changes.shape[1] - 1)]
     peak = changes[rows, best]
-    curvature = left - 2.0 * peak + right
-    shift = np.where(
-        curvature < 0, 0.5 * (left - right) / np.where(curvature < 0, curvature, -1), 0
-    )
-    return offsets[best] + step_px / 2.0 + np.clip(shift, -0.5, 0.5) * step_px, peak
+    shift = parabolic_offset(left, peak, right)
+    return offsets[best] + step_px / 2.0 + shift * step_px, peak
 
 
 def _climb(values: np.ndarray, start: np.ndarray, steps: int) -> np.ndarray:
