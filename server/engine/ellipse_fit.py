@@ -97,13 +97,21 @@ def _values_and_gradients(
     conics: np.ndarray, points: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """f(p), df/dx and df/dy of conics (K, 6) at points (N, 2), each (K, N). The conic and its
-    gradient are linear in the coefficients: three matrix products over the points'
-    monomials score every hypothesis at once."""
+    gradient are linear in the coefficients: one matrix product with the monomials of f,
+    df/dx and df/dy side by side (6 x 3N) scores every hypothesis at once."""
     x, y = points[:, 0], points[:, 1]
-    ones = np.ones_like(x)
-    value = conics @ np.stack([x * x, x * y, y * y, x, y, ones])
-    gx = conics[:, [0, 1, 3]] @ np.stack([2 * x, y, ones])
-    gy = conics[:, [1, 2, 4]] @ np.stack([x, 2 * y, ones])
+    ones, zeros = np.ones_like(x), np.zeros_like(x)
+    monomials = np.array(
+        [
+            [x * x, 2 * x, zeros],
+            [x * y, y, x],
+            [y * y, zeros, 2 * y],
+            [x, ones, zeros],
+            [y, zeros, ones],
+            [ones, zeros, zeros],
+        ]
+    )
+    value, gx, gy = np.moveaxis((conics @ monomials.reshape(6, -1)).reshape(-1, 3, len(x)), 1, 0)
     return value, gx, gy
 
 

@@ -24,6 +24,7 @@ Everything here is pure computation: frames and their time (s) come in as argume
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -52,9 +53,10 @@ from server.engine.ellipse_fit import (
 from server.engine.features import Ellipse
 
 BLACK_FRAME_MEAN_DN = 4.0
-FRAME_CHECK_STRIDE_PX = 4
-"""The black / saturated frame test averages every 4th pixel of every 4th row: a sixteenth of
-the frame estimates its mean to well under a DN."""
+FRAME_CHECK_ROW_STRIDE = 4
+"""The black / saturated frame test averages every 4th row: a quarter of the frame estimates
+its mean to well under a DN, and cv2.mean reads whole rows in 0.02 ms where NumPy's mean of
+every 4th pixel of every 4th row (a strided view) took 0.11 ms on a 640 x 480 frame."""
 MIN_CHROMA_FOR_HUE = 8.0
 """Lab chroma below which a pixel's hue is not trusted (glare, deep shade, grey)."""
 STATISTICS_STEP_PX = 2
@@ -69,6 +71,9 @@ COLOUR_EDGE_BLUR_PX = 1.0
 COLOUR_EDGE_KERNEL_PX = 5
 """Gaussian blur (sigma px, kernel px) of the ROI's Lab planes before the colour edges are
 located: sensor noise would otherwise make single-pixel differences the strongest."""
+COLOUR_EDGE_KERNEL = cv2.getGaussianKernel(COLOUR_EDGE_KERNEL_PX, COLOUR_EDGE_BLUR_PX, cv2.CV_32F)
+"""That blur's 1-D kernel: applied with cv2.sepFilter2D straight from the 8-bit Lab window to
+float32, without a float copy of the window first."""
 COLOUR_EDGE_SEARCH_PX = 3.0
 """How far (px) along its normal an outline point may move onto a colour edge: the membership
 edge it starts from is within a pixel or two of the outline."""
@@ -276,7 +281,7 @@ def validate_frame(image_bgr: object, intrinsics: CameraIntrinsics) -> str | Non
         return f"frame has shape {image_bgr.shape}, expected {expected}"
     if image_bgr.dtype != np.uint8:
         return f"frame has dtype {image_bgr.dtype}, expected uint8"
-    mean = float(image_bgr[::FRAME_CHECK_STRIDE_PX, ::FRAME_CHECK_STRIDE_PX].mean())
+    mean = float(np.mean(cv2.mean(image_bgr[::FRAME_CHECK_ROW_STRIDE])[:3]))
     if mean < BLACK_FRAME_MEAN_DN:
         return "frame is black"
     if mean > SATURATED_FRAME_MEAN_DN:
@@ -604,12 +609,10 @@ class AppleTracker:
         origin = np.array([colour.x0, colour.y0])
         low = np.maximum(np.floor(fit.inliers.min(axis=0) - origin - reach), 0).astype(int)
         high = np.ceil(fit.inliers.max(axis=0) - origin + reach).astype(int) + 1
-        window = colour.lab_u8[low[1] : high[1], low[0] : high[0]].astype(np.float32)
+        window = colour.lab_u8[low[1] : high[1], low[0] : high[0]]
         if min(window.shape[:2]) < COLOUR_EDGE_KERNEL_PX:
             return fit
-        smoothed = cv2.GaussianBlur(
-            window, (COLOUR_EDGE_KERNEL_PX, COLOUR_EDGE_KERNEL_PX), COLOUR_EDGE_BLUR_PX
-        )
+        smoothed = cv2.sepFilter2D(window, cv2.CV_32F, COLOUR_EDGE_KERNEL, COLOUR_EDGE_KERNEL)
         window_origin = (colour.x0 + int(low[0]), colour.y0 + int(low[1]))
         return refine_to_colour_edges(
             fit,
@@ -724,27 +727,33 @@ class AppleTracker:
         return min(max(midpoint, low), high)
 
     def _target_boundary(
-        self, contours, prior: Ellipse, size: tuple[int, int]
+        self, contours: Sequence[np.ndarray], prior: Ellipse, size: tuple[int, int]
     ) -> np.ndarray | None:
+        """The points (px) of the contours that lie near the predicted outline (in the band)
+        and off the frame's border, from the contours at least 30 % of whose points do. All
+        contours are tested at once, on their points concatenated: a large ROI's noise leaves
+        hundreds of small contours, which one by one cost more than the test."""
+        if not contours:
+            return None
         prior_radius = np.sqrt(prior.semi_major * prior.semi_minor)
         band = self.config.annulus if self._settled else self.config.annulus_unsettled
         inner, outer = band[0] * prior_radius, band[1] * prior_radius
-        kept = []
-        for contour in contours:
-            points = contour.reshape(-1, 2).astype(np.float64)
-            on_border = (
-                (points[:, 0] <= 0)
-                | (points[:, 1] <= 0)
-                | (points[:, 0] >= size[0] - 1)
-                | (points[:, 1] >= size[1] - 1)
-            )
-            distance = np.hypot(points[:, 0] - prior.xc, points[:, 1] - prior.yc)
-            near = (distance >= inner) & (distance <= outer) & ~on_border
-            if near.sum() >= 0.3 * len(points) and near.sum() >= 6:
-                kept.append(points[near])
-        if not kept:
+        lengths = np.array([len(contour) for contour in contours])
+        points = np.concatenate(contours).reshape(-1, 2).astype(np.float64)
+        on_border = (
+            (points[:, 0] <= 0)
+            | (points[:, 1] <= 0)
+            | (points[:, 0] >= size[0] - 1)
+            | (points[:, 1] >= size[1] - 1)
+        )
+        distance = np.hypot(points[:, 0] - prior.xc, points[:, 1] - prior.yc)
+        near = (distance >= inner) & (distance <= outer) & ~on_border
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        near_counts = np.add.reduceat(near.astype(np.int64), starts)
+        kept = (near_counts >= 0.3 * lengths) & (near_counts >= 6)
+        if not kept.any():
             return None
-        return np.concatenate(kept)
+        return points[near & np.repeat(kept, lengths)]
 
     def _inconsistency(self, fit: EllipseFit, prior: Ellipse) -> str | None:
         """Why a fit cannot be the tracked apple (None if it can)."""
