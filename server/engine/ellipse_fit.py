@@ -30,9 +30,14 @@ blur of both maps."""
 class RansacConfig:
     """RANSAC parameters: hypotheses per fit, inlier distance (px), and the sanity gate."""
 
-    iterations: int = 100
+    iterations: int = 25
     """Hypotheses per batch; batches are drawn until the standard RANSAC bound for the best
-    inlier ratio so far is met (``confidence``), at most ``max_iterations``."""
+    inlier ratio so far is met (``confidence``), at most ``max_iterations``. Small batches let
+    the bound stop the search early: a tracked outline's median inlier ratio, about 0.8,
+    needs 12 five-point samples (bottom-up's approach: 0.64-0.98 from the 5th to the 95th
+    percentile, 41-2 samples), and every batch also draws as many three-point circles. With
+    batches of 100 the accuracy along the scripted approaches and the occlusion sweep was
+    the same within the spread over seeds, for 0.4-0.5 ms more per frame."""
     max_iterations: int = 800
     confidence: float = 0.99
     inlier_threshold_px: float = 1.5
