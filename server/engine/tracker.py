@@ -24,6 +24,7 @@ Everything here is pure computation: frames and their time (s) come in as argume
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
@@ -33,15 +34,16 @@ import numpy as np
 from server.engine.camera import CameraIntrinsics
 from server.engine.decision import DecisionConfig, DecisionMatrix, Expectation, Selection
 from server.engine.detector import (
+    FRUIT_CHROMA_LAB,
+    FRUIT_CHROMA_SOFTNESS_LAB,
     LAB_UNITS_OF_LAB_U8,
     OPENING_KERNEL,
+    WARM_HUE_AXIS_DEG,
     Candidate,
     DetectorConfig,
     detect_candidates,
-    fruit_probability_of_chroma,
     lab_planes_of_u8,
     logistic,
-    warm_chroma_of,
 )
 from server.engine.ellipse_fit import (
     EllipseFit,
@@ -99,19 +101,41 @@ def saturation_of(chroma_lab: np.ndarray, lightness: np.ndarray) -> np.ndarray:
     return chroma_lab / (lightness + DARK_LIGHTNESS_LAB)
 
 
+INVERSE_LIGHTNESS_OF_U8 = (1.0 / (np.arange(256) * (100.0 / 255.0) + DARK_LIGHTNESS_LAB)).astype(
+    np.float32
+)
+"""1 / (L* + DARK_LIGHTNESS_LAB) of each 8-bit L (cv2.LUT): `saturation_of` over a ROI as one
+table look-up and one product per pixel, without a float L* plane."""
+
+
+def chroma_along_u8(
+    a_u8: np.ndarray, b_u8: np.ndarray, axis_deg: float, scale: float = 1.0, offset: float = 0.0
+) -> np.ndarray:
+    """scale * (a* cos(axis) + b* sin(axis)) + offset (float32) straight from OpenCV's 8-bit
+    a and b planes (a* + 128, b* + 128): one cv2.addWeighted pass, without float a* and b*
+    planes (five passes and two of the ROI's largest temporaries fewer per chroma)."""
+    c, s = math.cos(math.radians(axis_deg)), math.sin(math.radians(axis_deg))
+    bias = offset - 128.0 * scale * (c + s)
+    return cv2.addWeighted(a_u8, scale * c, b_u8, scale * s, bias, dtype=cv2.CV_32F)
+
+
 @dataclass(frozen=True)
 class RoiColour:
     """The colour planes of an image crop (origin x0, y0 px in the image), converted once per
-    frame and shared by the boundary search, the colour checks and the skin model."""
+    frame and shared by the boundary search, the colour checks and the skin model. Only the
+    planes the membership needs at every pixel are made in float: L* enters it only as
+    1 / (L* + DARK_LIGHTNESS_LAB), a* and b* only projected on a hue axis."""
 
     x0: int
     y0: int
     lab_u8: np.ndarray
     """The crop in OpenCV's 8-bit Lab encoding (H x W x 3 uint8); as float32 times
     LAB_UNITS_OF_LAB_U8, its differences are CIE76 colour differences."""
-    lightness: np.ndarray
-    a_star: np.ndarray
-    b_star: np.ndarray
+    a_u8: np.ndarray
+    b_u8: np.ndarray
+    """Its 8-bit a and b planes (a* + 128, b* + 128)."""
+    inverse_lightness: np.ndarray
+    """1 / (L* + DARK_LIGHTNESS_LAB) per pixel (float32)."""
     warm_chroma: np.ndarray
     """a* and b* on the detector's warm axis (`warm_chroma_of`)."""
     fruit: np.ndarray
@@ -119,13 +143,20 @@ class RoiColour:
 
     @classmethod
     def of(cls, image_bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> RoiColour:
-        """The crop [y0:y1, x0:x1] of a BGR frame. The planes come from the 8-bit Lab planes
-        split apart (`lab_planes_of_u8`), without a float copy of the whole crop."""
+        """The crop [y0:y1, x0:x1] of a BGR frame, its 8-bit Lab planes split apart before
+        anything is converted to float."""
         lab_u8 = cv2.cvtColor(image_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2LAB)
-        lightness, a_star, b_star = lab_planes_of_u8(lab_u8)
-        warm = warm_chroma_of(a_star, b_star)
-        fruit = fruit_probability_of_chroma(warm)
-        return cls(x0, y0, lab_u8, lightness, a_star, b_star, warm, fruit)
+        lightness_u8, a_u8, b_u8 = cv2.split(lab_u8)
+        inverse_lightness = cv2.LUT(lightness_u8, INVERSE_LIGHTNESS_OF_U8)
+        warm = chroma_along_u8(a_u8, b_u8, WARM_HUE_AXIS_DEG)
+        fruit_ramp = chroma_along_u8(
+            a_u8,
+            b_u8,
+            WARM_HUE_AXIS_DEG,
+            1.0 / FRUIT_CHROMA_SOFTNESS_LAB,
+            -FRUIT_CHROMA_LAB / FRUIT_CHROMA_SOFTNESS_LAB,
+        )
+        return cls(x0, y0, lab_u8, a_u8, b_u8, inverse_lightness, warm, logistic(fruit_ramp))
 
 
 @dataclass(frozen=True)
@@ -157,17 +188,15 @@ class SkinColour:
             (1 - rate) * self.saturation + rate * other.saturation,
         )
 
-    def likeness(
-        self, lightness: np.ndarray, a_star: np.ndarray, b_star: np.ndarray, fraction: float
-    ) -> np.ndarray:
-        """Per pixel of the given Lab planes (see `lab_planes`), in [0, 1] (float32): a logistic
-        ramp of the saturation along this skin's hue, at ``fraction`` of the skin's."""
-        axis = np.radians(self.hue_deg)
-        along = a_star * np.float32(np.cos(axis)) + b_star * np.float32(np.sin(axis))
+    def likeness(self, colour: RoiColour, fraction: float) -> np.ndarray:
+        """Per pixel of a ROI, in [0, 1] (float32): a logistic ramp of the saturation along
+        this skin's hue, at ``fraction`` of the skin's."""
         threshold = max(fraction * self.saturation, 1e-3)
-        return logistic(
-            (saturation_of(along, lightness) - threshold) / (SKIN_LIKENESS_SOFTNESS * threshold)
-        )
+        softness = SKIN_LIKENESS_SOFTNESS * threshold
+        along = chroma_along_u8(colour.a_u8, colour.b_u8, self.hue_deg, 1.0 / softness)
+        ramp = cv2.multiply(along, colour.inverse_lightness)
+        ramp -= np.float32(threshold / softness)
+        return logistic(ramp)
 
 
 class TrackerState(enum.StrEnum):
@@ -672,11 +701,15 @@ class AppleTracker:
         the skin's (see ``skin_saturation_fraction``)."""
         if self._skin is None:
             return colour.fruit
-        fraction = self.config.skin_saturation_fraction
-        likeness = self._skin.likeness(colour.lightness, colour.a_star, colour.b_star, fraction)
-        warm = saturation_of(colour.warm_chroma, colour.lightness)
-        shaded_fruit = logistic((warm - FRUIT_SATURATION) / FRUIT_SATURATION_SOFTNESS)
-        return np.maximum(colour.fruit, shaded_fruit) * likeness
+        likeness = self._skin.likeness(colour, self.config.skin_saturation_fraction)
+        shaded_ramp = cv2.multiply(
+            colour.warm_chroma, colour.inverse_lightness, scale=1.0 / FRUIT_SATURATION_SOFTNESS
+        )
+        shaded_ramp -= np.float32(FRUIT_SATURATION / FRUIT_SATURATION_SOFTNESS)
+        shaded_fruit = logistic(shaded_ramp)
+        np.maximum(colour.fruit, shaded_fruit, out=shaded_fruit)
+        shaded_fruit *= likeness
+        return shaded_fruit
 
     def _learn_skin(self, colour: RoiColour, ellipse: Ellipse) -> None:
         """Follow the target's skin colour from the inner part of the fitted outline (a
@@ -695,14 +728,14 @@ class AppleTracker:
             return
         step = STATISTICS_STEP_PX
         window = (slice(y0, y1, step), slice(x0, x1, step))
-        a_star, b_star = colour.a_star[window], colour.b_star[window]
+        lightness, a_star, b_star = lab_planes_of_u8(np.ascontiguousarray(colour.lab_u8[window]))
         yy, xx = np.ogrid[y0:y1:step, x0:x1:step]
         inside = (xx - cx) ** 2 + (yy - cy) ** 2 <= radius**2
         chroma = np.hypot(a_star, b_star)
         skin = inside & (chroma > MIN_CHROMA_FOR_HUE) & (colour.fruit[window] > 0.5)
         if np.count_nonzero(skin) < 20:
             return
-        seen = SkinColour.of(colour.lightness[window][skin], a_star[skin], b_star[skin])
+        seen = SkinColour.of(lightness[skin], a_star[skin], b_star[skin])
         self._skin = seen if self._skin is None else self._skin.blended(seen, SKIN_LEARNING_RATE)
 
     def _membership_threshold(
