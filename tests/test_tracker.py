@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from server.engine.camera import CameraIntrinsics
-from server.engine.detector import Candidate, DetectorConfig
+from server.engine.detector import Candidate, DetectorConfig, fruit_probability, lab_planes
 from server.engine.ellipse_fit import (
     EllipseFit,
     RansacConfig,
@@ -18,7 +18,14 @@ from server.engine.ellipse_fit import (
     refine_to_edges,
 )
 from server.engine.features import Ellipse
-from server.engine.tracker import AppleTracker, TrackerConfig, TrackerState
+from server.engine.tracker import (
+    AppleTracker,
+    RoiColour,
+    SkinColour,
+    TrackerConfig,
+    TrackerState,
+    saturation_of,
+)
 
 INTRINSICS = CameraIntrinsics()
 RED_BGR = (30, 40, 200)
@@ -61,6 +68,74 @@ def test_ransac_rejects_a_notch_and_a_leaf_edge() -> None:
     assert fit.ellipse.semi_major == pytest.approx(truth.semi_major, abs=0.3)
     assert fit.ellipse.semi_minor == pytest.approx(truth.semi_minor, abs=0.3)
     assert fit.inlier_ratio == pytest.approx(320 / 500, abs=0.03)
+
+
+class _CountingRng:
+    """A random generator that counts the hypotheses RANSAC draws."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+        self.drawn = 0
+
+    def integers(self, low: int, high: int, size: tuple[int, int]) -> np.ndarray:
+        self.drawn += size[0]
+        return self.rng.integers(low, high, size=size)
+
+
+def _outline_and_leaf_edge() -> tuple[Ellipse, np.ndarray, np.ndarray]:
+    """An ellipse's outline (400 points, 0.25 px noise) and as many points on a straight leaf
+    edge across it."""
+    truth = Ellipse(320.2, 240.9, 70.0, 64.0, 0.3)
+    noise = np.random.default_rng(5)
+    outline = truth.boundary(400) + noise.normal(0, 0.25, (400, 2))
+    leaf_edge = np.column_stack([np.linspace(240, 400, 400), 200 + 0.2 * np.arange(400)])
+    return truth, outline, leaf_edge
+
+
+def test_ransac_stops_when_the_standard_bound_is_met() -> None:
+    """A clean outline (inlier ratio 1) needs one batch; with half the points a leaf's edge,
+    the bound for 5-point samples at the configured confidence (184 at the ratio 0.52 found)
+    asks for several."""
+    _, outline, leaf_edge = _outline_and_leaf_edge()
+    config = RansacConfig()
+    clean = _CountingRng(1)
+    assert ransac_ellipse(outline, clean, config) is not None
+    assert clean.drawn == config.iterations
+    mixed = _CountingRng(2)
+    assert ransac_ellipse(np.concatenate([outline, leaf_edge]), mixed, config) is not None
+    assert 6 * config.iterations <= mixed.drawn <= config.max_iterations
+
+
+def test_ransac_finds_an_ellipse_half_lost_in_a_leaf_edge() -> None:
+    """Over 200 seeds the fit is the drawn ellipse (centre within 0.3 px) at least as often
+    as with the earlier batches of 100 hypotheses at 99 % confidence (177 of 200); batches of
+    25 at 99 % stopped after 150 hypotheses and found it 144 times."""
+    truth, outline, leaf_edge = _outline_and_leaf_edge()
+    points = np.concatenate([outline, leaf_edge])
+    found = 0
+    for seed in range(200):
+        fit = ransac_ellipse(points, np.random.default_rng(seed), RansacConfig())
+        assert fit is not None
+        found += np.hypot(fit.ellipse.xc - truth.xc, fit.ellipse.yc - truth.yc) < 0.3
+    assert found >= 177
+
+
+def test_roi_membership_planes_match_the_float_lab_formulas() -> None:
+    """The ROI's fruit membership and skin likeness, made from the 8-bit Lab planes (table
+    look-up, one addWeighted pass per chroma), agree with the formulas on float L*, a*, b*
+    (the detector's `fruit_probability`, `saturation_of` and a logistic by exp)."""
+    rng = np.random.default_rng(8)
+    image = rng.integers(0, 256, (64, 96, 3), dtype=np.uint8)
+    colour = RoiColour.of(image, 0, 0, 96, 64)
+    assert np.abs(colour.fruit - fruit_probability(image)).max() < 1e-5
+    skin = SkinColour(hue_deg=40.0, saturation=0.8)
+    lightness, a_star, b_star = (plane.astype(np.float64) for plane in lab_planes(image))
+    axis = np.radians(skin.hue_deg)
+    along = a_star * np.cos(axis) + b_star * np.sin(axis)
+    threshold = 0.35 * skin.saturation
+    ramp = (saturation_of(along, lightness) - threshold) / (0.3 * threshold)
+    expected = 1.0 / (1.0 + np.exp(-ramp))
+    assert np.abs(skin.likeness(colour, 0.35) - expected).max() < 1e-5
 
 
 def test_conic_through_five_points_of_an_ellipse_is_that_ellipse() -> None:
