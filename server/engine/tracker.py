@@ -112,8 +112,8 @@ def chroma_along_u8(
     a_u8: np.ndarray, b_u8: np.ndarray, axis_deg: float, scale: float = 1.0, offset: float = 0.0
 ) -> np.ndarray:
     """scale * (a* cos(axis) + b* sin(axis)) + offset (float32) straight from OpenCV's 8-bit
-    a and b planes (a* + 128, b* + 128): one cv2.addWeighted pass, without float a* and b*
-    planes (five passes and two of the ROI's largest temporaries fewer per chroma)."""
+    a and b planes (a* + 128, b* + 128): one cv2.addWeighted pass, where converting a and b
+    to float a* and b* took four passes over the ROI and each projection three more."""
     c, s = math.cos(math.radians(axis_deg)), math.sin(math.radians(axis_deg))
     bias = offset - 128.0 * scale * (c + s)
     return cv2.addWeighted(a_u8, scale * c, b_u8, scale * s, bias, dtype=cv2.CV_32F)
