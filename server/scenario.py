@@ -485,14 +485,20 @@ def build_world(scenario: Scenario, kinematics: MicoKinematics, source: str = ""
     target_center = _target_center(scenario, T_base_cam, intrinsics)
     apples = _apples(scenario, target_center, T_base_cam[:3, 3])
     _check_geometry(scenario, apples, T_base_cam[:3, 3], source)
-    leaves, branches = populate.grow_foliage(
-        apples,
-        n_leaves=scenario.foliage.leaves,
-        n_branches=scenario.foliage.branches,
-        seed=scenario.seed * 104729 + scenario.foliage.seed,
-        clear_view_from=T_base_cam[:3, 3] if scenario.foliage.clear_view else None,
-        clear_target_id=0 if scenario.foliage.clear_view else None,
-    )
+    try:
+        leaves, branches = populate.grow_foliage(
+            apples,
+            n_leaves=scenario.foliage.leaves,
+            n_branches=scenario.foliage.branches,
+            seed=scenario.seed * 104729 + scenario.foliage.seed,
+            clear_view_from=T_base_cam[:3, 3] if scenario.foliage.clear_view else None,
+            clear_target_id=0 if scenario.foliage.clear_view else None,
+        )
+    except ValueError as error:
+        raise ScenarioError(
+            f"{source}: seed {scenario.seed}: no foliage fits around these apples ({error}); "
+            "choose another seed"
+        ) from error
     scene = SceneSpec(
         apples=tuple(apples),
         leaves=leaves,

@@ -102,6 +102,15 @@ def test_start_joints_outside_limits_are_rejected(kinematics) -> None:
         build_world(scenario, kinematics, source)
 
 
+def test_a_seed_whose_foliage_cannot_be_grown_is_a_scenario_error(kinematics) -> None:
+    """outdoor-wind seed 32 puts a neighbour's stem between two apples where no limb's spur
+    can reach it (about one seed in twenty of outdoor-wind and occlusion): the command line
+    must name the scenario and the seed instead of raising from deep in the generator."""
+    scenario, source = load_scenario("outdoor-wind", ["seed=32"])
+    with pytest.raises(ScenarioError, match=r"outdoor-wind\.toml: seed 32: no foliage fits"):
+        build_world(scenario, kinematics, source)
+
+
 def test_gusts_below_mean_are_rejected() -> None:
     with pytest.raises(ScenarioError, match="gust_speed_kmh"):
         load_scenario("outdoor-wind", ["wind.gust_speed_kmh=5"])
