@@ -22,6 +22,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from server.bench_render import machine_info
+from server.scenario import ScenarioError
 
 LAWS = {
     "adaptive": {},
@@ -124,6 +125,8 @@ def markdown_table(aggregates: dict) -> str:
 
 
 def _run_all(cases, laws, seeds: int, baseline_seeds: int, jobs: int, out: Path) -> list[dict]:
+    """Every job's summary; a seed whose world cannot be built (about one in twenty of the
+    cluttered scenarios beyond seed 27) is skipped with a warning, its case one run short."""
     figure_dir = out / "figures"
     figure_dir.mkdir(parents=True, exist_ok=True)
     tasks = [
@@ -137,7 +140,10 @@ def _run_all(cases, laws, seeds: int, baseline_seeds: int, jobs: int, out: Path)
         bar = progress.add_task("servo runs", total=len(tasks))
         futures = [pool.submit(_one, *task) for task in tasks]
         for future in as_completed(futures):
-            results.append(future.result())
+            try:
+                results.append(future.result())
+            except ScenarioError as error:
+                progress.console.print(f"[yellow]skipped, the world cannot be built:[/] {error}")
             progress.advance(bar)
     return results
 
