@@ -250,11 +250,6 @@ def fruit_probability_of_lab_u8(lab_u8: np.ndarray) -> np.ndarray:
     return logistic(cv2.transform(lab_u8.astype(np.float32), _FRUIT_RAMP_OF_LAB_U8))
 
 
-def fruit_probability_of_chroma(warm_chroma_lab: np.ndarray) -> np.ndarray:
-    """`fruit_probability` of pixels given by their warm chroma (Lab units)."""
-    return logistic((warm_chroma_lab - FRUIT_CHROMA_LAB) / FRUIT_CHROMA_SOFTNESS_LAB)
-
-
 @dataclass(frozen=True)
 class _HoughCircle:
     """A circle from one band's Hough transform, in full-resolution px, with its votes as a
