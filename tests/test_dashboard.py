@@ -21,6 +21,12 @@ from server.runtime.host import HostSettings
 from server.testing import CHROMIUM_ARGS, free_port, serve_in_background
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "artifacts"
+DASHBOARD_DEADMAN_S = 2.0
+"""The deadman for the browser's lease (the server's default is 0.5 s). With the machine's cores
+busy (a shared CI runner; reproduced with three busy loops beside the test), headless Chromium's
+200 ms heartbeat arrived more than 0.5 s apart and the deadman failed the job mid-servo, as it
+must for a tablet that vanished; these tests are about the operator's flow, and the deadman's own
+behaviour is tested with the API in test_server.py."""
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 if CHROMIUM is None:
@@ -39,7 +45,7 @@ def live(tmp_path_factory):
     settings = ServerSettings(
         port=free_port(),
         data_dir=tmp_path_factory.mktemp("dash"),
-        engine=HostSettings(scenario="indoor"),
+        engine=HostSettings(scenario="indoor", deadman_s=DASHBOARD_DEADMAN_S),
     )
     with serve_in_background(settings) as (base, tokens, _):
         created = httpx.post(
@@ -112,9 +118,18 @@ def test_operator_flow_end_to_end(live, browser):
         timeout=15_000,
     )
     _shot(page, "4-servoing")
-    page.wait_for_function(
-        "document.querySelector('#engine-state').textContent === 'CONVERGED'", timeout=40_000
-    )
+    try:
+        page.wait_for_function(
+            "document.querySelector('#engine-state').textContent === 'CONVERGED'", timeout=40_000
+        )
+    except sync_api.TimeoutError:
+        status = httpx.get(f"{base}/api/v1/status", headers=headers).json()
+        logs = httpx.get(f"{base}/api/v1/logs?limit=15", headers=headers).json()["logs"]
+        _shot(page, "5-not-converged")
+        pytest.fail(
+            f"no CONVERGED within 40 s: engine {status['engine_state']} ({status['engine_reason']})"
+            f"; last logs: {[entry['message'] for entry in logs]}"
+        )
     _shot(page, "5-converged")
     traces = page.locator("#plot-error .scatterlayer .trace").count()
     assert traces >= 5, "the error plot has no traces"
