@@ -33,19 +33,21 @@ class RansacConfig:
     iterations: int = 25
     """Hypotheses per batch; batches are drawn until the standard RANSAC bound for the best
     inlier ratio so far is met (``confidence``), at most ``max_iterations``. Small batches let
-    the bound stop the search early: a tracked outline's median inlier ratio, about 0.8,
-    needs 18 five-point samples at 99.9 % (bottom-up's approach: 0.64-0.98 from the 5th to
-    the 95th percentile, 61-3 samples), and every batch also draws as many three-point
-    circles; one batch of 100 was drawn every frame before."""
+    the bound stop the search early: along bottom-up's approach the fitted outline's inlier
+    ratio is 0.68-0.98 from the 5th to the 95th percentile (median 0.84), which needs 43-3
+    five-point samples at 99.9 % (13 at the median; outdoor-wind: 0.70-0.79, 38-19), and every
+    batch also draws as many three-point circles; one batch of 100 was drawn every frame
+    before."""
     max_iterations: int = 800
     confidence: float = 0.999
     """99.9 % rather than the textbook 99 %: the bound assumes that any all-inlier sample gives
     the right ellipse, which noise and a structured outlier set (a leaf's edge across the
     outline) belie. With half of the points on a line across an ellipse, batches of 25 at
     99 % (150 hypotheses drawn) missed the ellipse in 56 of 200 seeds, batches of 100 at 99 %
-    (200 drawn) in 23, batches of 25 at 99.9 % (200 drawn) in 19; along bottom-up's approach
-    a fit takes 0.70 ms at 99.9 % against 0.68 ms at 99 % and 1.41 ms with batches of 100
-    (`test_ransac_finds_an_ellipse_half_lost_in_a_leaf_edge`)."""
+    (200 drawn) in 23, batches of 25 at 99.9 % (200 drawn) in 19
+    (`test_ransac_finds_an_ellipse_half_lost_in_a_leaf_edge`). Along bottom-up's approach,
+    the three timed on the same point sets in one run: median 0.88 ms per fit at 99.9 %,
+    0.73 ms at 99 %, 1.23 ms with batches of 100."""
     inlier_threshold_px: float = 1.5
     min_axis_ratio: float = 0.5
     max_radius_factor: float = 1.5
