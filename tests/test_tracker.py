@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -118,6 +120,32 @@ def test_ransac_finds_an_ellipse_half_lost_in_a_leaf_edge() -> None:
         assert fit is not None
         found += np.hypot(fit.ellipse.xc - truth.xc, fit.ellipse.yc - truth.yc) < 0.3
     assert found >= 177
+
+
+def test_ransac_refits_near_a_close_prior_without_drawing_hypotheses() -> None:
+    """A clean outline 1.5 px from where it was predicted is refitted from the prior's
+    neighbourhood: no random hypothesis is drawn and the fit is the drawn ellipse."""
+    truth, outline, _ = _outline_and_leaf_edge()
+    prior = replace(truth, xc=truth.xc + 1.2, yc=truth.yc - 0.9)
+    rng = _CountingRng(3)
+    fit = ransac_ellipse(outline, rng, RansacConfig(), prior=prior, gate_px=14.0)
+    assert fit is not None and rng.drawn == 0
+    assert np.hypot(fit.ellipse.xc - truth.xc, fit.ellipse.yc - truth.yc) < 0.1
+    assert fit.ellipse.semi_major == pytest.approx(truth.semi_major, abs=0.1)
+
+
+def test_ransac_with_a_prior_still_rejects_a_leaf_edge() -> None:
+    """With half the points on a leaf's edge the prior's neighbourhood refits to an ellipse
+    that holds too few of them: RANSAC draws hypotheses and finds the ellipse, not a
+    compromise with the edge, whether the prior is 1 px or 8 px off."""
+    truth, outline, leaf_edge = _outline_and_leaf_edge()
+    points = np.concatenate([outline, leaf_edge])
+    for offset_px in (1.0, 8.0):
+        rng = _CountingRng(4)
+        prior = replace(truth, xc=truth.xc + offset_px)
+        fit = ransac_ellipse(points, rng, RansacConfig(), prior=prior, gate_px=14.0)
+        assert fit is not None and rng.drawn > 0
+        assert np.hypot(fit.ellipse.xc - truth.xc, fit.ellipse.yc - truth.yc) < 0.3
 
 
 def test_roi_membership_planes_match_the_float_lab_formulas() -> None:

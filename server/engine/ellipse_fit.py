@@ -55,6 +55,15 @@ class RansacConfig:
     """Hypotheses are scored on an evenly spaced subset of at most about this many points (the
     contour is ordered, so the subset covers the whole outline); inliers use every point."""
     refine_rounds: int = 2
+    prior_reach_px: float = 3.0
+    """With a prior (the predicted outline), the points within this distance of it (px: the
+    prediction's error over one frame of motion) are refitted first, before any random
+    hypothesis (`ransac_ellipse`)."""
+    prior_shortcut_ratio: float = 0.7
+    """If that refit holds at least this share of all points within ``inlier_threshold_px``
+    it is the fit, and no hypotheses are drawn: a clean outline near its predicted place,
+    most frames while tracking. Below it (a leaf's edge, a neighbour, a jump) RANSAC decides.
+    Along bottom-up's approach the fitted outline's inlier ratio is 0.84 at the median."""
 
 
 @dataclass(frozen=True)
@@ -203,11 +212,22 @@ def ransac_ellipse(
     ``gate_px`` from the prior's centre or whose mean radius differs by more than a factor
     ``max_radius_factor``
     are discarded: the fit must describe the tracked apple, not a neighbour whose outline happens
-    to be in the same boundary.
+    to be in the same boundary. The prior's own neighbourhood is tried first: when the points
+    near the predicted outline refit to an ellipse that passes the same tests and holds
+    ``prior_shortcut_ratio`` of all points, that refit is the answer without any hypothesis
+    (a tracked apple's outline seldom moves more than ``prior_reach_px`` between frames).
     """
     points = np.asarray(points, dtype=np.float64)
     if len(points) < MIN_POINTS:
         return None
+    if prior is not None:
+        near_prior = _refit_near(points, prior, config)
+        if (
+            near_prior is not None
+            and near_prior.inlier_ratio >= config.prior_shortcut_ratio
+            and _passes_prior_tests(near_prior, config, prior, gate_px)
+        ):
+            return near_prior
     origin = points.mean(axis=0)
     scale = max(float(np.abs(points - origin).max()), 1.0)
     unit = (points - origin) / scale
@@ -230,6 +250,22 @@ def ransac_ellipse(
         return None
     inliers = within_sampson_distance(best[None, :], unit, config.inlier_threshold_px / scale)[0]
     return _refine(points, inliers, config)
+
+
+def _refit_near(points: np.ndarray, prior: Ellipse, config: RansacConfig) -> EllipseFit | None:
+    """`_refine` started from the points within ``prior_reach_px`` of the prior outline."""
+    near = within_sampson_distance(ellipse_to_conic(prior)[None, :], points, config.prior_reach_px)
+    if near[0].sum() < MIN_POINTS:
+        return None
+    return _refine(points, near[0], config)
+
+
+def _passes_prior_tests(
+    fit: EllipseFit, config: RansacConfig, prior: Ellipse, gate_px: float
+) -> bool:
+    """Whether a fit passes the shape and prior tests `_plausible` puts hypotheses to."""
+    conic = ellipse_to_conic(fit.ellipse)[None, :]
+    return bool(_plausible(conic, config, prior, gate_px, np.zeros(2), 1.0)[0])
 
 
 def _required_iterations(inlier_ratio: float, config: RansacConfig) -> int:

@@ -64,6 +64,14 @@ MIN_CHROMA_FOR_HUE = 8.0
 STATISTICS_STEP_PX = 2
 """Colour statistics (the membership threshold's medians, the skin model) use every second
 pixel in each direction: a quarter of the work, the same medians to well within their spread."""
+SURROUNDINGS_STEP_PX = 4
+"""The membership threshold's surroundings (a ring out to 1.6 radii, most of the ROI's area)
+are sampled every 4th pixel in each direction: over 2 000 samples for a large apple, about 180
+for one of 30 px radius, each median well within its spread."""
+BAND_CROP_MARGIN_PX = 12.0
+"""Margin (px) of the crop beyond the outer edge of the band: the membership blur's reach
+(3 sigma), the edge refinements' search along the normals (4 px) and the colour-edge window's
+margin (COLOUR_EDGE_SEARCH_PX + COLOUR_EDGE_MARGIN_PX)."""
 SKIN_LEARNING_RATE = 0.2
 """Share of each frame's skin colour in the running average."""
 
@@ -316,6 +324,19 @@ def validate_frame(image_bgr: object, intrinsics: CameraIntrinsics) -> str | Non
     if mean > SATURATED_FRAME_MEAN_DN:
         return "frame is saturated"
     return None
+
+
+def _crop_bounds(
+    x_px: float, y_px: float, half_px: float, width_px: int, height_px: int
+) -> tuple[int, int, int, int]:
+    """x0, x1, y0, y1 (px, end exclusive) of the square of half-side ``half_px`` around a
+    point, clipped to the frame."""
+    return (
+        int(max(0, x_px - half_px)),
+        int(min(width_px, x_px + half_px + 1)),
+        int(max(0, y_px - half_px)),
+        int(min(height_px, y_px + half_px + 1)),
+    )
 
 
 def _squared_distances_px2(x0: int, x1: int, y0: int, y1: int, prior: Ellipse) -> np.ndarray:
@@ -658,16 +679,20 @@ class AppleTracker:
     ) -> tuple[np.ndarray, np.ndarray, RoiColour] | None:
         """Chain-code boundary points (px) of the apple-coloured regions in the ROI that belong
         to the target (those whose contour runs mostly near the predicted outline), with the
-        ROI's membership map and colour planes."""
+        membership map and colour planes of the crop they were found in.
+
+        Once the target's size is known from a fit, boundary points are kept only in the narrow
+        band around the predicted outline (`TrackerConfig.annulus`), so the colour planes are
+        made only for the square that holds the band and the refinements' reach
+        (`BAND_CROP_MARGIN_PX`): about 60 % of the ROI's pixels for a large apple. The membership
+        threshold's surroundings, out to the ROI's edge, are sampled sparsely instead
+        (`_membership_threshold`)."""
         height, width = image_bgr.shape[:2]
-        x0, x1 = (
-            int(max(0, roi.x_px - roi.radius_px)),
-            int(min(width, roi.x_px + roi.radius_px + 1)),
-        )
-        y0, y1 = (
-            int(max(0, roi.y_px - roi.radius_px)),
-            int(min(height, roi.y_px + roi.radius_px + 1)),
-        )
+        prior_radius = float(np.sqrt(prior.semi_major * prior.semi_minor))
+        half = roi.radius_px
+        if self._settled:
+            half = min(half, self.config.annulus[1] * prior_radius + BAND_CROP_MARGIN_PX)
+        x0, x1, y0, y1 = _crop_bounds(prior.xc, prior.yc, half, width, height)
         if x1 - x0 < 8 or y1 - y0 < 8:
             return None
         colour = RoiColour.of(image_bgr, x0, y0, x1, y1)
@@ -675,7 +700,7 @@ class AppleTracker:
             self._target_membership(colour), (0, 0), self.config.membership_blur_px
         )
         squared_distance = _squared_distances_px2(x0, x1, y0, y1, prior)
-        threshold = self._membership_threshold(membership, squared_distance, prior)
+        threshold = self._membership_threshold(image_bgr, roi, prior, membership, squared_distance)
         mask = (membership > threshold) & (squared_distance <= np.float32(roi.radius_px**2))
         mask = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, OPENING_KERNEL)
         contours, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))
@@ -739,25 +764,52 @@ class AppleTracker:
         self._skin = seen if self._skin is None else self._skin.blended(seen, SKIN_LEARNING_RATE)
 
     def _membership_threshold(
-        self, membership: np.ndarray, squared_distance_px2: np.ndarray, prior: Ellipse
+        self,
+        image_bgr: np.ndarray,
+        roi: Roi,
+        prior: Ellipse,
+        membership: np.ndarray,
+        squared_distance_px2: np.ndarray,
     ) -> float:
-        """Half-way between the apple's membership (inside half the predicted radius) and its
-        surroundings' (a ring outside it), so that greyish bark or a noisy backdrop next to the
-        apple does not merge with it; bounded so that a poor estimate cannot run away. Pixels
-        are placed by their squared distance (px^2) from the predicted centre."""
+        """Half-way between the apple's membership (inside half the predicted radius, from the
+        crop's blurred ``membership``, whose pixels lie at ``squared_distance_px2`` from the
+        predicted centre) and its surroundings' (a ring outside it, sampled from the frame every
+        SURROUNDINGS_STEP_PX), so that greyish bark or a noisy backdrop next to the apple does
+        not merge with it; bounded so that a poor estimate cannot run away."""
         radius2 = prior.semi_major * prior.semi_minor
         step = STATISTICS_STEP_PX
-        membership, distance2 = membership[::step, ::step], squared_distance_px2[::step, ::step]
-        inside = membership[distance2 <= np.float32(0.5**2 * radius2)]
-        ring = (distance2 >= np.float32(1.25**2 * radius2)) & (
-            distance2 <= np.float32(1.6**2 * radius2)
-        )
-        outside = membership[ring]
+        inside = membership[::step, ::step][
+            squared_distance_px2[::step, ::step] <= np.float32(0.5**2 * radius2)
+        ]
+        outside = self._surroundings_membership(image_bgr, roi, prior)
         if inside.size == 0 or outside.size == 0:
             return self.config.membership_threshold
         midpoint = 0.5 * (float(np.median(inside)) + float(np.median(outside)))
         low, high = self.config.membership_threshold_range
         return min(max(midpoint, low), high)
+
+    def _surroundings_membership(
+        self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse
+    ) -> np.ndarray:
+        """The target membership (unblurred) of every SURROUNDINGS_STEP_PX-th pixel of the ROI
+        in the ring 1.25-1.6 predicted radii from the predicted centre: what lies next to the
+        apple, for the threshold. A sparse sample of the frame rather than a crop of the
+        ROI's planes, which end short of the ring once the band is narrow."""
+        height, width = image_bgr.shape[:2]
+        radius = float(np.sqrt(prior.semi_major * prior.semi_minor))
+        x0, x1, y0, y1 = _crop_bounds(
+            prior.xc, prior.yc, min(roi.radius_px, 1.6 * radius), width, height
+        )
+        step = SURROUNDINGS_STEP_PX
+        sample = np.ascontiguousarray(image_bgr[y0:y1:step, x0:x1:step])
+        colour = RoiColour.of(sample, 0, 0, sample.shape[1], sample.shape[0])
+        dx2 = ((np.arange(x0, x1, step) - prior.xc) ** 2).astype(np.float32)
+        dy2 = ((np.arange(y0, y1, step) - prior.yc) ** 2).astype(np.float32)
+        distance2 = dy2[:, None] + dx2[None, :]
+        ring = (distance2 >= np.float32(1.25**2 * radius * radius)) & (
+            distance2 <= np.float32(1.6**2 * radius * radius)
+        )
+        return self._target_membership(colour)[ring]
 
     def _target_boundary(
         self, contours: Sequence[np.ndarray], prior: Ellipse, size: tuple[int, int]
