@@ -653,8 +653,8 @@ class AppleTracker:
     def _on_colour_edges(
         self, fit: EllipseFit, colour: RoiColour, membership: np.ndarray
     ) -> EllipseFit:
-        """`refine_to_colour_edges` on the ROI's Lab planes, smoothed only in the window the
-        outline's normals reach (the outline's bounding box: under half of the ROI)."""
+        """`refine_to_colour_edges` on the crop's Lab planes, smoothed only in the window the
+        outline's normals reach (the outline's bounding box and the normals' reach)."""
         reach = COLOUR_EDGE_SEARCH_PX + COLOUR_EDGE_MARGIN_PX
         origin = np.array([colour.x0, colour.y0])
         low = np.maximum(np.floor(fit.inliers.min(axis=0) - origin - reach), 0).astype(int)
