@@ -63,7 +63,10 @@ class RansacConfig:
     """If that refit holds at least this share of all points within ``inlier_threshold_px``
     it is the fit, and no hypotheses are drawn: a clean outline near its predicted place,
     most frames while tracking. Below it (a leaf's edge, a neighbour, a jump) RANSAC decides.
-    Along bottom-up's approach the fitted outline's inlier ratio is 0.84 at the median."""
+    A clean outline's own inlier ratio is well below 1 (contour pixels, shading): along
+    bottom-up's approach 0.68-0.99 from the 5th to the 95th percentile, median 0.84, for the
+    refit and for RANSAC alike; where the refit holds 70 % its centre is within 0.4 px of
+    RANSAC's fit in 95 % of those frames (0.04 px median)."""
 
 
 @dataclass(frozen=True)
