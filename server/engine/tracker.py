@@ -64,9 +64,12 @@ MIN_CHROMA_FOR_HUE = 8.0
 STATISTICS_STEP_PX = 2
 """Colour statistics (the membership threshold's medians, the skin model) use every second
 pixel in each direction: a quarter of the work, the same medians to well within their spread."""
+SURROUNDINGS_RING = (1.25, 1.6)
+"""Inner and outer radius (multiples of the predicted radius) of the ring whose membership is
+the apple's surroundings for the membership threshold."""
 SURROUNDINGS_STEP_PX = 4
-"""The membership threshold's surroundings (a ring out to 1.6 radii, most of the ROI's area)
-are sampled every 4th pixel in each direction: over 2 000 samples for a large apple, about 180
+"""The membership threshold's surroundings (SURROUNDINGS_RING, most of the ROI's area) are
+sampled every 4th pixel in each direction: over 2 000 samples for a large apple, about 180
 for one of 30 px radius, each median well within its spread."""
 BAND_CROP_MARGIN_PX = 12.0
 """Margin (px) of the crop beyond the outer edge of the band: the membership blur's reach
@@ -339,12 +342,14 @@ def _crop_bounds(
     )
 
 
-def _squared_distances_px2(x0: int, x1: int, y0: int, y1: int, prior: Ellipse) -> np.ndarray:
-    """Squared distance (px^2, float32) of every pixel of the crop [y0:y1, x0:x1] from the
-    predicted centre: one pass over the crop (the sum of a column and a row of squares), and
-    compared with squared radii no square root is needed."""
-    dx2 = ((np.arange(x0, x1) - prior.xc) ** 2).astype(np.float32)
-    dy2 = ((np.arange(y0, y1) - prior.yc) ** 2).astype(np.float32)
+def _squared_distances_px2(
+    x0: int, x1: int, y0: int, y1: int, prior: Ellipse, step: int = 1
+) -> np.ndarray:
+    """Squared distance (px^2, float32) of every ``step``-th pixel of the crop [y0:y1, x0:x1]
+    from the predicted centre: one pass over the crop (the sum of a column and a row of
+    squares), and compared with squared radii no square root is needed."""
+    dx2 = ((np.arange(x0, x1, step) - prior.xc) ** 2).astype(np.float32)
+    dy2 = ((np.arange(y0, y1, step) - prior.yc) ** 2).astype(np.float32)
     return dy2[:, None] + dx2[None, :]
 
 
@@ -792,22 +797,21 @@ class AppleTracker:
         self, image_bgr: np.ndarray, roi: Roi, prior: Ellipse
     ) -> np.ndarray:
         """The target membership (unblurred) of every SURROUNDINGS_STEP_PX-th pixel of the ROI
-        in the ring 1.25-1.6 predicted radii from the predicted centre: what lies next to the
+        in the SURROUNDINGS_RING around the predicted centre: what lies next to the
         apple, for the threshold. A sparse sample of the frame rather than a crop of the
         ROI's planes, which end short of the ring once the band is narrow."""
         height, width = image_bgr.shape[:2]
         radius = float(np.sqrt(prior.semi_major * prior.semi_minor))
+        inner, outer = SURROUNDINGS_RING
         x0, x1, y0, y1 = _crop_bounds(
-            prior.xc, prior.yc, min(roi.radius_px, 1.6 * radius), width, height
+            prior.xc, prior.yc, min(roi.radius_px, outer * radius), width, height
         )
         step = SURROUNDINGS_STEP_PX
         sample = np.ascontiguousarray(image_bgr[y0:y1:step, x0:x1:step])
         colour = RoiColour.of(sample, 0, 0, sample.shape[1], sample.shape[0])
-        dx2 = ((np.arange(x0, x1, step) - prior.xc) ** 2).astype(np.float32)
-        dy2 = ((np.arange(y0, y1, step) - prior.yc) ** 2).astype(np.float32)
-        distance2 = dy2[:, None] + dx2[None, :]
-        ring = (distance2 >= np.float32(1.25**2 * radius * radius)) & (
-            distance2 <= np.float32(1.6**2 * radius * radius)
+        distance2 = _squared_distances_px2(x0, x1, y0, y1, prior, step)
+        ring = (distance2 >= np.float32((inner * radius) ** 2)) & (
+            distance2 <= np.float32((outer * radius) ** 2)
         )
         return self._target_membership(colour)[ring]
 
